@@ -1,0 +1,145 @@
+//! Fused trilinear upsampling + softmax + soft-argmin + uncertainty (DESIGN §3).
+//!
+//! The naive form upsamples the `L×h×w` cost to `maxdisp×H×W` (`align_corners=False` on all
+//! three axes), takes a softmax over disparity and the expectation. At 640×480 that volume is
+//! 236 MB of f32; here each output pixel is done on its own in O(`maxdisp`) stack space.
+//!
+//! With the ×4 factor the upsampled logits along disparity are piecewise linear: `D = 0, 1`
+//! take `c₀`, `D = 4k+2 … 4k+5` lie between `c_k` and `c_{k+1}` at fractions
+//! `1/8, 3/8, 5/8, 7/8`, and `D = 4L−2, 4L−1` take `c_{L−1}`. Within a segment the
+//! exponentials are a geometric sequence, so each segment costs two `exp`s, not four. The
+//! sequence is walked from its larger end with a ratio ≤ 1: no term overflows, and the
+//! largest term of the pixel is exactly 1 (the max is subtracted), so the sum never vanishes.
+
+use crate::error::{check_len, Error};
+use crate::grid::{Grid, DOWNSAMPLE};
+
+/// Source taps of one output index along an axis upsampled ×4 with `align_corners=False`:
+/// `src = (i + 0.5)/4 − 0.5`, clamped below at 0 and above at `n − 1`.
+#[inline]
+fn taps(i: usize, n: usize) -> (usize, usize, f32) {
+    // (i + 0.5)/4 − 0.5 = (2i − 3)/8; the fraction is a multiple of 1/8, exact in f32.
+    let num = 2 * i as isize - 3;
+    if num <= 0 {
+        return (0, 0, 0.0);
+    }
+    let i0 = (num / 8) as usize;
+    let frac = (num % 8) as f32 / 8.0;
+    if i0 >= n - 1 {
+        (n - 1, n - 1, 0.0)
+    } else {
+        (i0, i0 + 1, frac)
+    }
+}
+
+/// Disparity and uncertainty of one pixel from its `L` interpolated logits.
+///
+/// `exps` is scratch for the `4L` exponentials, laid out `[k][j]` for `D = 4k + j`.
+#[inline]
+fn pixel<const L: usize>(c: &[f64; L], exps: &mut [[f32; 4]; L]) -> (f32, f32) {
+    // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger side.
+    let mut m = c[0].max(c[L - 1]);
+    let mut kmax = 0;
+    for (k, &v) in c.iter().enumerate() {
+        if v > c[kmax] {
+            kmax = k;
+        }
+    }
+    for k in 0..L - 1 {
+        let (a, b) = (c[k], c[k + 1]);
+        m = m.max(0.875 * a.max(b) + 0.125 * a.min(b));
+    }
+    // Flat list position D → (D / 4, D % 4).
+    let mut put = |d: usize, v: f32| exps[d / 4][d % 4] = v;
+    // Arguments relative to the max are formed in f64 and are ≤ 0, so each f32 `exp` is
+    // accurate to an ulp; the ratios' own rounding is damped by the terms they scale.
+    let ex = |v: f64| libm::expf(v as f32);
+    let e0 = ex(c[0] - m);
+    put(0, e0);
+    put(1, e0);
+    for k in 0..L - 1 {
+        let (a, b) = (c[k], c[k + 1]);
+        let delta = b - a;
+        let base = 4 * k + 2;
+        // z_j = a + (2j+1)/8·Δ for j = 0..4; ratio e^{Δ/4} between neighbours.
+        if delta >= 0.0 {
+            let r = ex(-0.25 * delta);
+            let mut v = ex(a + 0.875 * delta - m);
+            for j in (0..4).rev() {
+                put(base + j, v);
+                v *= r;
+            }
+        } else {
+            let r = ex(0.25 * delta);
+            let mut v = ex(a + 0.125 * delta - m);
+            for j in 0..4 {
+                put(base + j, v);
+                v *= r;
+            }
+        }
+    }
+    let el = ex(c[L - 1] - m);
+    put(4 * L - 2, el);
+    put(4 * L - 1, el);
+
+    // Moments about the strongest level's position (bin k sits at 4k + 1.5): the large terms
+    // then carry small offsets, so f32 summation error does not scale with the disparity.
+    let origin = 4.0 * kmax as f32 + 1.5;
+    let (mut s, mut s1) = (0.0f32, 0.0f32);
+    for (k, q) in exps.iter().enumerate() {
+        for (j, &e) in q.iter().enumerate() {
+            s += e;
+            s1 += e * ((4 * k + j) as f32 - origin);
+        }
+    }
+    let d = origin + s1 / s;
+    let mut su = 0.0f32;
+    for (k, q) in exps.iter().enumerate() {
+        for (j, &e) in q.iter().enumerate() {
+            su += e * ((4 * k + j) as f32 - d).abs();
+        }
+    }
+    (d, su / s)
+}
+
+/// Regresses a cost `[L][h][w]` (a logit: larger = more likely) into full-resolution
+/// disparity and uncertainty (`4h × 4w`, pixels); `maxdisp = 4L`.
+pub fn regress<const L: usize>(cost: &[f32], grid: Grid, disparity: &mut [f32], uncertainty: &mut [f32]) -> Result<(), Error> {
+    if L < 2 {
+        return Err(Error::Dimensions("regression needs at least 2 levels"));
+    }
+    let cells = grid.cells();
+    check_len("cost", cost.len(), L * cells)?;
+    check_len("disparity", disparity.len(), grid.pixels())?;
+    check_len("uncertainty", uncertainty.len(), grid.pixels())?;
+    let (h, w, width) = (grid.h(), grid.w(), grid.width());
+    // The column is interpolated in f64: with two near-equal modes far apart the disparity
+    // moves ~30 px per unit of logit difference, so f32 interpolation error would show.
+    let mut col = [0.0f64; L];
+    let mut exps = [[0.0f32; 4]; L];
+    for oy in 0..grid.height() {
+        let (y0, y1, fy) = taps(oy, h);
+        for ox in 0..width {
+            let (x0, x1, fx) = taps(ox, w);
+            let (fx, fy) = (fx as f64, fy as f64);
+            let (i00, i01, i10, i11) = (y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1);
+            for (l, v) in col.iter_mut().enumerate() {
+                let p = &cost[l * cells..];
+                // PyTorch's order: interpolate along x within each row, then along y.
+                let (a, b, c, d) = (p[i00] as f64, p[i01] as f64, p[i10] as f64, p[i11] as f64);
+                let top = a + fx * (b - a);
+                let bot = c + fx * (d - c);
+                *v = top + fy * (bot - top);
+            }
+            let (d, u) = pixel(&col, &mut exps);
+            disparity[oy * width + ox] = d;
+            uncertainty[oy * width + ox] = u;
+        }
+    }
+    Ok(())
+}
+
+/// The maximum disparity (pixels, exclusive) that `L` levels cover.
+pub const fn maxdisp(levels: usize) -> usize {
+    levels * DOWNSAMPLE
+}

@@ -1,0 +1,205 @@
+//! The DiffuVolume reverse process for one frame (paper §3.3; DESIGN §1.4).
+//!
+//! Generic over the backbone ([`Aggregator`]) and the randomness ([`NoiseSource`]), so the
+//! loop is tested on the host with a toy aggregator and a bare-metal user can plug an NPU.
+
+use crate::config::{Config, EpsFrom, Start};
+use crate::ddim::{EpsCoef, StepCoef};
+use crate::error::{Error, SampleError};
+use crate::filter::TimeBias;
+use crate::noise::NoiseSource;
+use crate::renewal::{self, Value};
+use crate::schedule::{DdimStep, Schedule, MAX_STEPS};
+use crate::volume::VolumeView;
+use crate::workspace::Workspace;
+use crate::{filter, integrate, regress, twohot};
+use heapless::Vec;
+
+/// The cost-aggregation network: maps the volume (and the filter) to a one-channel cost
+/// `[L][h][w]`, a logit (larger = more likely).
+pub trait Aggregator {
+    /// The implementation's error.
+    type Error;
+    /// The base (unfiltered) network's cost.
+    fn base(&mut self, volume: &VolumeView<'_>, cost: &mut [f32]) -> Result<(), Self::Error>;
+    /// The DiffuVolume network's cost on `V ⊙ W`; `filter` is `W`, `[L][h][w]`, broadcast over
+    /// channels. An implementation may form the product itself or hand both to its graph.
+    fn filtered(&mut self, volume: &VolumeView<'_>, filter: &[f32], cost: &mut [f32]) -> Result<(), Self::Error>;
+}
+
+/// What the observer sees after each step's regression.
+#[derive(Debug, Clone, Copy)]
+pub struct StepReport<'a> {
+    /// Step number, from 0.
+    pub index: usize,
+    /// The step's time `t`.
+    pub t: usize,
+    /// The next time (`-1` on the last step).
+    pub t_next: i32,
+    /// The step's filter `W` (`[L][h][w]`).
+    pub filter: &'a [f32],
+    /// The step's disparity (full resolution).
+    pub disparity: &'a [f32],
+    /// The step's uncertainty (full resolution).
+    pub uncertainty: &'a [f32],
+    /// The cumulative reliability mask after this step (`h·w`).
+    pub reliable: &'a [f32],
+}
+
+/// A validated configuration with its DDIM coefficients and the bundle's time-bias table.
+#[derive(Debug, Clone)]
+pub struct Sampler<'b, const L: usize> {
+    config: Config,
+    steps: Vec<DdimStep, MAX_STEPS>,
+    bias: TimeBias<'b, L>,
+}
+
+fn finite(what: &'static str, v: &[f32]) -> Result<(), Error> {
+    if v.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(Error::NonFinite(what))
+    }
+}
+
+impl<'b, const L: usize> Sampler<'b, L> {
+    /// Validates `config` and precomputes its schedule.
+    pub fn new(config: Config, bias: TimeBias<'b, L>) -> Result<Self, Error> {
+        config.validate()?;
+        let steps = Schedule::cosine().ddim(config.steps, config.eta)?;
+        Ok(Sampler { config, steps, bias })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// The DDIM steps it runs.
+    pub fn steps(&self) -> &[DdimStep] {
+        &self.steps
+    }
+
+    /// Runs one frame; the result is in `ws` ([`Workspace::disparity`], [`Workspace::uncertainty`]).
+    pub fn run<A: Aggregator, N: NoiseSource>(
+        &self,
+        volume: &VolumeView<'_>,
+        agg: &mut A,
+        noise: &mut N,
+        ws: &mut Workspace<'_, L>,
+    ) -> Result<(), SampleError<A::Error>> {
+        self.run_observed(volume, agg, noise, ws, |_| {})
+    }
+
+    /// [`Sampler::run`], calling `observer` after every step (per-step disparities, the
+    /// filter's entropy, …).
+    pub fn run_observed<A: Aggregator, N: NoiseSource, F: FnMut(&StepReport<'_>)>(
+        &self,
+        volume: &VolumeView<'_>,
+        agg: &mut A,
+        noise: &mut N,
+        ws: &mut Workspace<'_, L>,
+        mut observer: F,
+    ) -> Result<(), SampleError<A::Error>> {
+        let grid = ws.grid;
+        if volume.levels() != L || volume.h() != grid.h() || volume.w() != grid.w() {
+            return Err(Error::Dimensions("volume does not match the workspace grid or L").into());
+        }
+        let cfg = &self.config;
+        let has_base = cfg.needs_base();
+        if has_base {
+            agg.base(volume, ws.cost).map_err(SampleError::Aggregator)?;
+            finite("base cost", ws.cost)?;
+            regress::regress::<L>(ws.cost, grid, ws.base, ws.uncertainty)?;
+            twohot::reduce(ws.base, grid, regress::maxdisp(L), ws.reduced_base)?;
+            integrate::accumulate(ws.output, ws.base, cfg.weights[0], true)?;
+        }
+        match cfg.start {
+            Start::TwoHotBase => twohot::encode(ws.reduced_base, L, true, ws.state)?,
+            Start::Gaussian => noise.fill_gaussian(ws.state)?,
+        }
+        if cfg.renewal.map(|r| r.value) == Some(Value::QSampleChain) {
+            twohot::encode(ws.reduced_base, L, false, ws.chain)?;
+        }
+        ws.reliable.fill(0.0);
+
+        for (i, step) in self.steps.iter().enumerate() {
+            filter::compute(ws.state, self.bias.at(step.t), ws.filter)?;
+            agg.filtered(volume, ws.filter, ws.cost).map_err(SampleError::Aggregator)?;
+            finite("filtered cost", ws.cost)?;
+            regress::regress::<L>(ws.cost, grid, ws.disparity, ws.uncertainty)?;
+            if let Some(r) = &cfg.renewal {
+                renewal::update_reliable(ws.disparity, ws.base, ws.uncertainty, grid, r, ws.reliable)?;
+            }
+            integrate::accumulate(ws.output, ws.disparity, cfg.weights[i + 1], i == 0 && !has_base)?;
+            observer(&StepReport {
+                index: i,
+                t: step.t,
+                t_next: step.t_next,
+                filter: ws.filter,
+                disparity: ws.disparity,
+                uncertainty: ws.uncertainty,
+                reliable: ws.reliable,
+            });
+            let Some(update) = step.update else { break };
+            self.advance(step, update.into(), ws, noise)?;
+        }
+        Ok(())
+    }
+
+    /// DDIM update and renewal after a step's regression: `x ← sqrt(ᾱ_next)·x̂0 + c·ε + σ·z`,
+    /// then `x ← where(reliable, x, renewal value)`.
+    fn advance<N: NoiseSource>(&self, step: &DdimStep, coef: StepCoef, ws: &mut Workspace<'_, L>, noise: &mut N) -> Result<(), Error> {
+        let grid = ws.grid;
+        // x̂0 = clamp(2·two-hot(d) − 1, −1, 1), written over the consumed cost buffer.
+        twohot::reduce(ws.disparity, grid, regress::maxdisp(L), ws.reduced)?;
+        twohot::encode(ws.reduced, L, true, ws.cost)?;
+        let x0 = &*ws.cost;
+        let eps = EpsCoef::new(step.alpha_bar);
+        noise.fill_gaussian(ws.noise)?;
+        match self.config.eps_from {
+            EpsFrom::Filter => {
+                for (((x, &e), &a), &z) in ws.state.iter_mut().zip(ws.filter.iter()).zip(x0).zip(ws.noise.iter()) {
+                    *x = coef.next(a, eps.eps(e, a), z);
+                }
+            }
+            EpsFrom::State => {
+                for ((x, &a), &z) in ws.state.iter_mut().zip(x0).zip(ws.noise.iter()) {
+                    *x = coef.next(a, eps.eps(*x, a), z);
+                }
+            }
+        }
+        let Some(r) = self.config.renewal else {
+            return Ok(());
+        };
+        let sa = libm::sqrt(step.alpha_bar) as f32;
+        let sb = libm::sqrt(1.0 - step.alpha_bar) as f32;
+        let value: &[f32] = match r.value {
+            Value::Uniform => {
+                noise.fill_uniform(ws.noise)?;
+                ws.noise
+            }
+            Value::Gaussian => {
+                noise.fill_gaussian(ws.noise)?;
+                ws.noise
+            }
+            Value::QSampleBase => {
+                noise.fill_gaussian(ws.noise)?;
+                // The filter buffer is free again: it holds two-hot(d_base) for the q_sample.
+                twohot::encode(ws.reduced_base, L, false, ws.filter)?;
+                for (z, &p) in ws.noise.iter_mut().zip(ws.filter.iter()) {
+                    *z = renewal::q_sample(p, *z, sa, sb);
+                }
+                ws.noise
+            }
+            Value::QSampleChain => {
+                noise.fill_gaussian(ws.noise)?;
+                for (r, &z) in ws.chain.iter_mut().zip(ws.noise.iter()) {
+                    *r = renewal::q_sample(*r, z, sa, sb);
+                }
+                ws.chain
+            }
+        };
+        renewal::apply(ws.state, value, ws.reliable)
+    }
+}

@@ -1,0 +1,233 @@
+//! Cost-volume construction from 1/4-resolution features (paper Eq. 1 and 2; DESIGN §4).
+//!
+//! Layout `[C][L][h][w]`, row-major: the `G` group-wise correlation channels (the *mean* of the
+//! products within each group, Eq. 2), then the `Fc` left features, then the `Fc` right
+//! features taken at `x − l` (concatenation, Eq. 1). Every channel is zero where `x < l`, as
+//! GwcNet does. The volume is written straight into an f16 or f32 buffer; storing it in f16
+//! halves the largest buffer of a frame.
+
+use crate::error::{check_len, Error};
+use half::f16;
+
+/// A scalar a volume can be stored in.
+pub trait Element: Copy + Default + Send + Sync + 'static {
+    /// Rounds an f32 into the storage type.
+    fn from_f32(v: f32) -> Self;
+    /// Widens to f32.
+    fn to_f32(self) -> f32;
+}
+
+impl Element for f32 {
+    #[inline]
+    fn from_f32(v: f32) -> Self {
+        v
+    }
+    #[inline]
+    fn to_f32(self) -> f32 {
+        self
+    }
+}
+
+impl Element for f16 {
+    #[inline]
+    fn from_f32(v: f32) -> Self {
+        f16::from_f32(v)
+    }
+    #[inline]
+    fn to_f32(self) -> f32 {
+        f16::to_f32(self)
+    }
+}
+
+/// Which volume the encoder's features are turned into.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Recipe {
+    /// Group-wise correlation groups `G` (0: none).
+    pub groups: usize,
+    /// Channels of each correlation feature map `F` (a multiple of `G`).
+    pub gwc_features: usize,
+    /// Concatenation features per view `Fc` (0: none).
+    pub cat_features: usize,
+}
+
+impl Recipe {
+    /// Volume channels `C = G + 2·Fc`.
+    pub fn channels(&self) -> usize {
+        self.groups + 2 * self.cat_features
+    }
+
+    fn validate(&self) -> Result<(), Error> {
+        if self.channels() == 0 {
+            return Err(Error::Dimensions("volume recipe has no channels"));
+        }
+        if (self.groups == 0) != (self.gwc_features == 0) {
+            return Err(Error::Dimensions("groups and correlation features must both be zero or both non-zero"));
+        }
+        if self.groups != 0 && self.gwc_features % self.groups != 0 {
+            return Err(Error::Dimensions("correlation features are not a multiple of groups"));
+        }
+        Ok(())
+    }
+}
+
+/// The encoder's 1/4-resolution feature maps, each `[channels][h][w]` row-major f32.
+#[derive(Debug, Clone, Copy)]
+pub struct Features<'a> {
+    /// Left correlation features `[F][h][w]`.
+    pub gwc_left: &'a [f32],
+    /// Right correlation features `[F][h][w]`.
+    pub gwc_right: &'a [f32],
+    /// Left concatenation features `[Fc][h][w]`.
+    pub cat_left: &'a [f32],
+    /// Right concatenation features `[Fc][h][w]`.
+    pub cat_right: &'a [f32],
+    /// Rows of the maps.
+    pub h: usize,
+    /// Columns of the maps.
+    pub w: usize,
+}
+
+/// Builds the volume of `recipe` over `levels` disparities into `out` (`C·L·h·w` elements).
+pub fn build<T: Element>(recipe: &Recipe, feats: &Features<'_>, levels: usize, out: &mut [T]) -> Result<(), Error> {
+    recipe.validate()?;
+    let (h, w) = (feats.h, feats.w);
+    let plane = h * w;
+    check_len("gwc_left", feats.gwc_left.len(), recipe.gwc_features * plane)?;
+    check_len("gwc_right", feats.gwc_right.len(), recipe.gwc_features * plane)?;
+    check_len("cat_left", feats.cat_left.len(), recipe.cat_features * plane)?;
+    check_len("cat_right", feats.cat_right.len(), recipe.cat_features * plane)?;
+    check_len("volume", out.len(), recipe.channels() * levels * plane)?;
+    if levels == 0 {
+        return Err(Error::Dimensions("levels must be non-zero"));
+    }
+    out.fill(T::default());
+    let per_group = if recipe.groups == 0 { 0 } else { recipe.gwc_features / recipe.groups };
+    let channel_len = levels * plane;
+    for g in 0..recipe.groups {
+        let dst = &mut out[g * channel_len..][..channel_len];
+        for l in 0..levels.min(w) {
+            for y in 0..h {
+                let row = &mut dst[(l * h + y) * w..][..w];
+                for (x, o) in row.iter_mut().enumerate().skip(l) {
+                    // Sum then divide, as `mean` does: the reference can match exactly.
+                    let mut s = 0.0f32;
+                    for k in 0..per_group {
+                        let base = (g * per_group + k) * plane + y * w;
+                        s += feats.gwc_left[base + x] * feats.gwc_right[base + x - l];
+                    }
+                    *o = T::from_f32(s / per_group as f32);
+                }
+            }
+        }
+    }
+    let fc = recipe.cat_features;
+    for (side, src) in [feats.cat_left, feats.cat_right].into_iter().enumerate() {
+        for k in 0..fc {
+            let c = recipe.groups + side * fc + k;
+            let dst = &mut out[c * channel_len..][..channel_len];
+            for l in 0..levels.min(w) {
+                // Left features stay at x, right features are read at x − l.
+                let shift = if side == 0 { 0 } else { l };
+                for y in 0..h {
+                    let s = &src[k * plane + y * w..][..w];
+                    let row = &mut dst[(l * h + y) * w..][..w];
+                    for x in l..w {
+                        row[x] = T::from_f32(s[x - shift]);
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The stored elements of a volume.
+#[derive(Debug, Clone, Copy)]
+pub enum VolumeData<'a> {
+    /// Half-precision storage (the default between steps).
+    F16(&'a [f16]),
+    /// Single-precision storage.
+    F32(&'a [f32]),
+}
+
+/// A read-only `[C][L][h][w]` volume in f16 or f32.
+#[derive(Debug, Clone, Copy)]
+pub struct VolumeView<'a> {
+    data: VolumeData<'a>,
+    channels: usize,
+    levels: usize,
+    h: usize,
+    w: usize,
+}
+
+impl<'a> VolumeView<'a> {
+    /// Wraps stored elements, checking their count against `C·L·h·w`.
+    pub fn new(data: VolumeData<'a>, channels: usize, levels: usize, h: usize, w: usize) -> Result<Self, Error> {
+        let len = match data {
+            VolumeData::F16(d) => d.len(),
+            VolumeData::F32(d) => d.len(),
+        };
+        if channels == 0 || levels == 0 || h == 0 || w == 0 {
+            return Err(Error::Dimensions("volume dimensions must be non-zero"));
+        }
+        check_len("volume", len, channels * levels * h * w)?;
+        Ok(VolumeView {
+            data,
+            channels,
+            levels,
+            h,
+            w,
+        })
+    }
+
+    /// Channels `C`.
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+    /// Disparity levels `L`.
+    pub fn levels(&self) -> usize {
+        self.levels
+    }
+    /// Rows `h`.
+    pub fn h(&self) -> usize {
+        self.h
+    }
+    /// Columns `w`.
+    pub fn w(&self) -> usize {
+        self.w
+    }
+    /// Cells per level (`h·w`).
+    pub fn cells(&self) -> usize {
+        self.h * self.w
+    }
+    /// Elements (`C·L·h·w`).
+    pub fn len(&self) -> usize {
+        self.channels * self.levels * self.cells()
+    }
+    /// Whether the volume has no elements (never, for a constructed view).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// The stored elements.
+    pub fn data(&self) -> VolumeData<'a> {
+        self.data
+    }
+
+    /// Widens channel `c` (`L·h·w` values) into `out`.
+    pub fn read_channel(&self, c: usize, out: &mut [f32]) -> Result<(), Error> {
+        let n = self.levels * self.cells();
+        if c >= self.channels {
+            return Err(Error::Dimensions("channel index out of range"));
+        }
+        check_len("channel", out.len(), n)?;
+        match self.data {
+            VolumeData::F16(d) => {
+                for (o, v) in out.iter_mut().zip(&d[c * n..(c + 1) * n]) {
+                    *o = v.to_f32();
+                }
+            }
+            VolumeData::F32(d) => out.copy_from_slice(&d[c * n..(c + 1) * n]),
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,1 @@
+"""Reference backbone for DiffuVolume-edge: synthetic data, networks, training, export."""

@@ -1,0 +1,189 @@
+"""Training: the base network, then the DiffuVolume aggregator (DESIGN §1.6).
+
+    python -m models.train --stage base --minutes 30 --out runs/ref
+    python -m models.train --stage dv   --minutes 20 --out runs/ref
+
+Stage ``base`` trains encoder + base aggregator with smooth-L1 on ``0 < gt < maxdisp``.
+Stage ``dv`` freezes the encoder, copies the base aggregator's weights into the DV aggregator
+and trains it with the time MLP under the forward process: one ``t ~ U{0..T−1}`` per batch,
+``x_t = sqrt(ᾱ_t)·(2·twohot(gt)−1) + sqrt(1−ᾱ_t)·ε``, ``W = filter(x_t, b(t))``.
+Both stages stop after ``--iters`` iterations or ``--minutes`` minutes, whichever comes first,
+checkpoint every ``--ckpt-every`` iterations, and resume from ``OUT/<stage>.pt`` if present.
+Fixed seeds; the log is ``OUT/<stage>.log`` (one line per logging interval).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from . import net, synth
+
+
+class Batches:
+    """Deterministic training batches from the synthetic generator (seed = split start + index)."""
+
+    def __init__(self, split: str, height: int, width: int, batch: int, pool: int):
+        self.lo = synth.SPLITS[split][0]
+        self.h, self.w, self.batch, self.pool = height, width, batch, pool
+        self.cache: dict[int, synth.Scene] = {}
+
+    def scene(self, i: int) -> synth.Scene:
+        i %= self.pool
+        if i not in self.cache:
+            self.cache[i] = synth.render(self.lo + i, self.h, self.w)
+        return self.cache[i]
+
+    def get(self, it: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        # A permutation per epoch, seeded by the epoch: resumable and deterministic.
+        per_epoch = self.pool // self.batch
+        epoch, k = divmod(it, per_epoch)
+        order = np.random.default_rng(epoch).permutation(self.pool)
+        idx = order[k * self.batch : (k + 1) * self.batch]
+        s = [self.scene(int(i)) for i in idx]
+        left = torch.from_numpy(np.stack([x.left for x in s]))
+        right = torch.from_numpy(np.stack([x.right for x in s]))
+        disp = torch.from_numpy(np.stack([x.disparity for x in s]))
+        return net.normalise(left), net.normalise(right), disp
+
+
+def disparity_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Smooth-L1 over 0 < gt < maxdisp (DESIGN §1.6)."""
+    mask = (gt > 0) & (gt < net.MAXDISP)
+    return F.smooth_l1_loss(pred[mask], gt[mask])
+
+
+def q_sample_filter(disp: torch.Tensor, t: int, tmlp: net.TimeMLP, ab: np.ndarray, gen: torch.Generator) -> torch.Tensor:
+    """The forward process on the ground-truth two-hot, then the filter W(x_t, t).
+
+    The noise is drawn on the CPU from ``gen`` so runs are identical on any device."""
+    x0 = net.twohot(disp) * 2 - 1
+    eps = torch.randn(x0.shape, generator=gen).to(disp.device)
+    xt = float(np.sqrt(ab[t])) * x0 + float(np.sqrt(1 - ab[t])) * eps
+    bias = tmlp(torch.full((disp.shape[0],), t, dtype=torch.long, device=disp.device))
+    return net.diffusion_filter(xt, bias)
+
+
+def main() -> None:
+    """Command line (see module docs)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--stage", choices=["base", "dv"], required=True)
+    p.add_argument("--out", default="runs/ref")
+    p.add_argument("--iters", type=int, default=100_000)
+    p.add_argument("--minutes", type=float, default=30.0)
+    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--height", type=int, default=128)
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--pool", type=int, default=4000, help="distinct training scenes")
+    p.add_argument("--pixels", type=int, default=8192, help="supervised pixels per image")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--ckpt-every", type=int, default=100)
+    p.add_argument("--log-every", type=int, default=20)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--device", default="cpu")
+    a = p.parse_args()
+
+    torch.manual_seed(0)
+    torch.set_num_threads(a.threads)
+    os.makedirs(a.out, exist_ok=True)
+    dev = torch.device(a.device)
+    enc, base_agg = net.Encoder().to(dev), net.Aggregator().to(dev)
+    tmlp, dv_agg = net.TimeMLP().to(dev), net.Aggregator().to(dev)
+    ckpt_path = os.path.join(a.out, f"{a.stage}.pt")
+    start_it = 0
+    if a.stage == "base":
+        params = list(enc.parameters()) + list(base_agg.parameters())
+    else:
+        base = torch.load(os.path.join(a.out, "base.pt"), map_location=dev)
+        enc.load_state_dict(base["encoder"])
+        base_agg.load_state_dict(base["aggregator"])
+        dv_agg.load_state_dict(base["aggregator"])  # fine-tune from the base's weights
+        enc.eval()
+        for q in enc.parameters():
+            q.requires_grad_(False)
+        params = list(dv_agg.parameters()) + list(tmlp.parameters())
+    opt = torch.optim.Adam(params, lr=a.lr)
+    if os.path.exists(ckpt_path):
+        ck = torch.load(ckpt_path, map_location=dev)
+        enc.load_state_dict(ck["encoder"])
+        if a.stage == "base":
+            base_agg.load_state_dict(ck["aggregator"])
+        else:
+            dv_agg.load_state_dict(ck["dv_aggregator"])
+            tmlp.load_state_dict(ck["time_mlp"])
+        opt.load_state_dict(ck["opt"])
+        start_it = ck["iter"]
+        print(f"resumed {ckpt_path} at iteration {start_it}")
+
+    data = Batches("train", a.height, a.width, a.batch, a.pool)
+    ab = net.cosine_alphas_cumprod()
+    log = open(os.path.join(a.out, f"{a.stage}.log"), "a")
+    t0 = time.time()
+    run_loss, run_epe, n = 0.0, 0.0, 0
+
+    def save(it: int) -> None:
+        state = {"iter": it, "encoder": enc.state_dict(), "opt": opt.state_dict()}
+        if a.stage == "base":
+            state["aggregator"] = base_agg.state_dict()
+        else:
+            state.update(aggregator=base_agg.state_dict(), dv_aggregator=dv_agg.state_dict(), time_mlp=tmlp.state_dict())
+        torch.save(state, ckpt_path + ".tmp")
+        os.replace(ckpt_path + ".tmp", ckpt_path)
+
+    it = start_it
+    while it < a.iters and time.time() - t0 < a.minutes * 60:
+        # Step decay: lr/4 for the last third of the iteration or time budget.
+        late = it > 2 * a.iters // 3 or time.time() - t0 > a.minutes * 40
+        for g in opt.param_groups:
+            g["lr"] = a.lr * (0.25 if late else 1.0)
+        left, right, disp = data.get(it)
+        left, right, disp = left.to(dev), right.to(dev), disp.to(dev)
+        gen = torch.Generator().manual_seed(it)
+        if a.stage == "base":
+            enc.train()
+            base_agg.train()
+            vol = net.build_volume(*enc(left, right))
+            cost = base_agg(vol)
+        else:
+            dv_agg.train()
+            with torch.no_grad():
+                vol = net.build_volume(*enc(left, right))
+            t = int(torch.randint(0, net.T_STEPS, (1,), generator=gen))
+            filt = q_sample_filter(disp, t, tmlp, ab, gen)
+            cost = dv_agg(vol, filt)
+        # The loss sees the exact regression at a random subset of pixels (regress_at), which
+        # is ~30x cheaper than materialising the full maxdisp x H x W probability volume.
+        b, hh, ww = disp.shape
+        ys = torch.randint(0, hh, (b, a.pixels), generator=gen).to(dev)
+        xs = torch.randint(0, ww, (b, a.pixels), generator=gen).to(dev)
+        pred = net.regress_at(cost, ys, xs)
+        disp = torch.gather(disp.reshape(b, -1), 1, ys * ww + xs)
+        loss = disparity_loss(pred, disp)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        it += 1
+        with torch.no_grad():
+            m = (disp > 0) & (disp < net.MAXDISP)
+            run_epe += float((pred - disp).abs()[m].mean())
+        run_loss += float(loss)
+        n += 1
+        if it % a.log_every == 0:
+            line = f"iter {it} loss {run_loss / n:.4f} epe {run_epe / n:.3f} elapsed_s {time.time() - t0:.0f}"
+            print(line, flush=True)
+            log.write(line + "\n")
+            log.flush()
+            run_loss, run_epe, n = 0.0, 0.0, 0
+        if it % a.ckpt_every == 0:
+            save(it)
+    save(it)
+    print(f"stopped at iteration {it}")
+
+
+if __name__ == "__main__":
+    main()
