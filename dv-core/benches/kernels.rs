@@ -1,1 +1,86 @@
-fn main() {}
+//! criterion benchmarks of the per-frame kernels at 640×480 (grid 120×160, L = 48).
+//! `cargo bench -p dv-core --bench kernels`; ns/pixel = reported time / 307 200.
+#![allow(missing_docs)] // criterion_group! generates undocumented items
+
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use dv_core::ddim::{EpsCoef, StepCoef};
+use dv_core::volume::{build, Features, Recipe};
+use dv_core::{filter, regress, twohot, Grid, NoiseSource, Pcg32, Schedule};
+use half::f16;
+use std::hint::black_box;
+
+const L: usize = 48;
+
+fn kernels(c: &mut Criterion) {
+    let grid = Grid::from_image(480, 640).unwrap();
+    let (cells, pixels) = (grid.cells(), grid.pixels());
+    let mut rng = Pcg32::new(1);
+    let mut rand = |n: usize| {
+        let mut v = vec![0.0f32; n];
+        rng.fill_gaussian(&mut v).unwrap();
+        v
+    };
+    let mut g = c.benchmark_group("640x480");
+    g.throughput(Throughput::Elements(pixels as u64));
+    g.sample_size(10);
+
+    let recipe = Recipe {
+        groups: 8,
+        gwc_features: 32,
+        cat_features: 4,
+    };
+    let (gl, gr, cl, cr) = (rand(32 * cells), rand(32 * cells), rand(4 * cells), rand(4 * cells));
+    let feats = Features {
+        gwc_left: &gl,
+        gwc_right: &gr,
+        cat_left: &cl,
+        cat_right: &cr,
+        h: grid.h(),
+        w: grid.w(),
+    };
+    let mut vol = vec![f16::ZERO; recipe.channels() * L * cells];
+    g.bench_function("volume_gwc8_cat4_f16", |b| {
+        b.iter(|| build(&recipe, &feats, L, black_box(&mut vol)).unwrap())
+    });
+
+    let cost: Vec<f32> = rand(L * cells).iter().map(|v| 4.0 * v).collect();
+    let (mut d, mut u) = (vec![0.0; pixels], vec![0.0; pixels]);
+    g.bench_function("regress", |b| {
+        b.iter(|| regress::regress::<L>(black_box(&cost), grid, &mut d, &mut u).unwrap())
+    });
+
+    let x = rand(L * cells);
+    let bias = [0.1f32; L];
+    let mut w = vec![0.0; L * cells];
+    g.bench_function("filter", |b| {
+        b.iter(|| filter::compute::<L>(black_box(&x), &bias, &mut w).unwrap())
+    });
+
+    let disp: Vec<f32> = (0..pixels).map(|i| (i % 190) as f32).collect();
+    let mut reduced = vec![0.0; cells];
+    let mut th = vec![0.0; L * cells];
+    g.bench_function("twohot", |b| {
+        b.iter(|| {
+            twohot::reduce(black_box(&disp), grid, 4 * L, &mut reduced).unwrap();
+            twohot::encode(&reduced, L, true, &mut th).unwrap();
+        })
+    });
+
+    let step = Schedule::cosine().ddim(5, 1.0).unwrap()[1];
+    let coef: StepCoef = step.update.unwrap().into();
+    let eps = EpsCoef::new(step.alpha_bar);
+    let z = rand(L * cells);
+    let mut state = x.clone();
+    g.bench_function("ddim_step", |b| {
+        b.iter(|| {
+            for (((s, &e), &a), &n) in state.iter_mut().zip(&w).zip(&th).zip(&z) {
+                *s = coef.next(a, eps.eps(e, a), n);
+            }
+            black_box(&state);
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, kernels);
+criterion_main!(benches);

@@ -73,7 +73,9 @@ impl Config {
         }
         if let Some(r) = &self.renewal {
             if r.tau_base.is_nan() || r.tau_base <= 0.0 || r.tau_unc.is_nan() || r.tau_unc <= 0.0 {
-                return Err(Error::InvalidConfig("renewal thresholds must be > 0 (infinity allowed)"));
+                return Err(Error::InvalidConfig(
+                    "renewal thresholds must be > 0 (infinity allowed)",
+                ));
             }
         }
         Ok(())
@@ -124,9 +126,10 @@ impl Config {
 }
 
 /// The named sampler presets (DESIGN §1.5).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Preset {
     /// ACVNet on SceneFlow (the library default): 5 steps from two-hot(d_base).
+    #[default]
     AcvnetSceneflow,
     /// PCWNet on KITTI 2012: 3 steps from noise, chained q_sample renewal.
     PcwnetKitti12,
@@ -210,12 +213,6 @@ impl Preset {
                 weights: weights(&[0.0, 1.0]),
             },
         }
-    }
-}
-
-impl Default for Preset {
-    fn default() -> Self {
-        Preset::AcvnetSceneflow
     }
 }
 

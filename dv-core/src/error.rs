@@ -31,10 +31,7 @@ impl fmt::Display for Error {
                 buffer,
                 expected,
                 actual,
-            } => write!(
-                f,
-                "buffer `{buffer}` has {actual} elements, {expected} needed"
-            ),
+            } => write!(f, "buffer `{buffer}` has {actual} elements, {expected} needed"),
             Error::Dimensions(what) => write!(f, "bad dimensions: {what}"),
             Error::InvalidConfig(what) => write!(f, "invalid sampler configuration: {what}"),
             Error::NonFinite(what) => write!(f, "non-finite value in {what}"),

@@ -50,7 +50,7 @@ pub fn value(x: f32, bias: f32) -> f32 {
 /// `W` from a state `x` `[L][cells]` and the step's bias row.
 pub fn compute<const L: usize>(x: &[f32], bias: &[f32; L], out: &mut [f32]) -> Result<(), Error> {
     check_len("filter", out.len(), x.len())?;
-    if x.len() % L != 0 {
+    if !x.len().is_multiple_of(L) {
         return Err(Error::Dimensions("state length is not a multiple of L"));
     }
     let cells = x.len() / L;

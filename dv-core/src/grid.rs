@@ -29,7 +29,7 @@ impl Grid {
 
     /// The grid of a full-resolution image of `height × width` pixels (multiples of 4).
     pub fn from_image(height: usize, width: usize) -> Result<Self, Error> {
-        if height % DOWNSAMPLE != 0 || width % DOWNSAMPLE != 0 {
+        if !height.is_multiple_of(DOWNSAMPLE) || !width.is_multiple_of(DOWNSAMPLE) {
             return Err(Error::Dimensions("image sides must be multiples of 4"));
         }
         Grid::new(height / DOWNSAMPLE, width / DOWNSAMPLE)

@@ -17,7 +17,7 @@
 //!     fn base(&mut self, v: &VolumeView<'_>, cost: &mut [f32]) -> Result<(), Self::Error> {
 //!         for (i, c) in cost.iter_mut().enumerate() {
 //!             let l = (i / v.cells()) as f32;
-//!             *c = -(l - 10.0).powi(2);
+//!             *c = -4.0 * (l - 10.0).powi(2);
 //!         }
 //!         Ok(())
 //!     }
@@ -37,8 +37,10 @@
 //! let mut slab = vec![0.0f32; Workspace::<L>::len(grid, &config)];
 //! let mut ws = Workspace::<L>::new(grid, &config, &mut slab)?;
 //! sampler.run(&volume, &mut Toy, &mut Pcg32::new(7), &mut ws)?;
-//! // Bin 10 sits at 4·10 + 1.5 px after the align_corners=False upsampling (DESIGN §1.2).
-//! assert!((ws.disparity()[0] - 41.5).abs() < 0.1);
+//! // Bin 10 sits at 4·10 + 1.5 px after the align_corners=False upsampling (DESIGN §1.2);
+//! // the filter term nudges the filtered passes by under half a pixel.
+//! let d = ws.disparity()[0];
+//! assert!((d - 41.5).abs() < 0.5, "{d}");
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 //!

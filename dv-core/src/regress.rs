@@ -83,28 +83,35 @@ fn pixel<const L: usize>(c: &[f64; L], exps: &mut [[f32; 4]; L]) -> (f32, f32) {
     put(4 * L - 1, el);
 
     // Moments about the strongest level's position (bin k sits at 4k + 1.5): the large terms
-    // then carry small offsets, so f32 summation error does not scale with the disparity.
-    let origin = 4.0 * kmax as f32 + 1.5;
-    let (mut s, mut s1) = (0.0f32, 0.0f32);
+    // then carry small offsets, so summation error does not scale with the disparity.
+    // The sums are f64: a broad distribution spreads its mass over all 4L terms, and f32
+    // accumulation of the uncertainty would drift by ~1e-4 px.
+    let origin = 4.0 * kmax as f64 + 1.5;
+    let (mut s, mut s1) = (0.0f64, 0.0f64);
     for (k, q) in exps.iter().enumerate() {
         for (j, &e) in q.iter().enumerate() {
-            s += e;
-            s1 += e * ((4 * k + j) as f32 - origin);
+            s += e as f64;
+            s1 += e as f64 * ((4 * k + j) as f64 - origin);
         }
     }
     let d = origin + s1 / s;
-    let mut su = 0.0f32;
+    let mut su = 0.0f64;
     for (k, q) in exps.iter().enumerate() {
         for (j, &e) in q.iter().enumerate() {
-            su += e * ((4 * k + j) as f32 - d).abs();
+            su += e as f64 * ((4 * k + j) as f64 - d).abs();
         }
     }
-    (d, su / s)
+    (d as f32, (su / s) as f32)
 }
 
 /// Regresses a cost `[L][h][w]` (a logit: larger = more likely) into full-resolution
 /// disparity and uncertainty (`4h × 4w`, pixels); `maxdisp = 4L`.
-pub fn regress<const L: usize>(cost: &[f32], grid: Grid, disparity: &mut [f32], uncertainty: &mut [f32]) -> Result<(), Error> {
+pub fn regress<const L: usize>(
+    cost: &[f32],
+    grid: Grid,
+    disparity: &mut [f32],
+    uncertainty: &mut [f32],
+) -> Result<(), Error> {
     if L < 2 {
         return Err(Error::Dimensions("regression needs at least 2 levels"));
     }

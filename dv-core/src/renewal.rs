@@ -73,7 +73,7 @@ pub fn q_sample(p: f32, eps: f32, sqrt_ab: f32, sqrt_one_minus_ab: f32) -> f32 {
 pub fn apply(x: &mut [f32], value: &[f32], reliable: &[f32]) -> Result<(), Error> {
     check_len("renewal value", value.len(), x.len())?;
     let cells = reliable.len();
-    if cells == 0 || x.len() % cells != 0 {
+    if cells == 0 || !x.len().is_multiple_of(cells) {
         return Err(Error::Dimensions("state is not a whole number of levels"));
     }
     for (xs, vs) in x.chunks_exact_mut(cells).zip(value.chunks_exact(cells)) {

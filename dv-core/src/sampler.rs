@@ -125,19 +125,20 @@ impl<'b, const L: usize> Sampler<'b, L> {
 
         for (i, step) in self.steps.iter().enumerate() {
             filter::compute(ws.state, self.bias.at(step.t), ws.filter)?;
-            agg.filtered(volume, ws.filter, ws.cost).map_err(SampleError::Aggregator)?;
+            agg.filtered(volume, ws.filter, ws.cost)
+                .map_err(SampleError::Aggregator)?;
             finite("filtered cost", ws.cost)?;
-            regress::regress::<L>(ws.cost, grid, ws.disparity, ws.uncertainty)?;
+            regress::regress::<L>(ws.cost, grid, ws.step_disparity, ws.uncertainty)?;
             if let Some(r) = &cfg.renewal {
-                renewal::update_reliable(ws.disparity, ws.base, ws.uncertainty, grid, r, ws.reliable)?;
+                renewal::update_reliable(ws.step_disparity, ws.base, ws.uncertainty, grid, r, ws.reliable)?;
             }
-            integrate::accumulate(ws.output, ws.disparity, cfg.weights[i + 1], i == 0 && !has_base)?;
+            integrate::accumulate(ws.output, ws.step_disparity, cfg.weights[i + 1], i == 0 && !has_base)?;
             observer(&StepReport {
                 index: i,
                 t: step.t,
                 t_next: step.t_next,
                 filter: ws.filter,
-                disparity: ws.disparity,
+                disparity: ws.step_disparity,
                 uncertainty: ws.uncertainty,
                 reliable: ws.reliable,
             });
@@ -149,10 +150,16 @@ impl<'b, const L: usize> Sampler<'b, L> {
 
     /// DDIM update and renewal after a step's regression: `x ← sqrt(ᾱ_next)·x̂0 + c·ε + σ·z`,
     /// then `x ← where(reliable, x, renewal value)`.
-    fn advance<N: NoiseSource>(&self, step: &DdimStep, coef: StepCoef, ws: &mut Workspace<'_, L>, noise: &mut N) -> Result<(), Error> {
+    fn advance<N: NoiseSource>(
+        &self,
+        step: &DdimStep,
+        coef: StepCoef,
+        ws: &mut Workspace<'_, L>,
+        noise: &mut N,
+    ) -> Result<(), Error> {
         let grid = ws.grid;
         // x̂0 = clamp(2·two-hot(d) − 1, −1, 1), written over the consumed cost buffer.
-        twohot::reduce(ws.disparity, grid, regress::maxdisp(L), ws.reduced)?;
+        twohot::reduce(ws.step_disparity, grid, regress::maxdisp(L), ws.reduced)?;
         twohot::encode(ws.reduced, L, true, ws.cost)?;
         let x0 = &*ws.cost;
         let eps = EpsCoef::new(step.alpha_bar);

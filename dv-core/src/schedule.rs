@@ -43,10 +43,7 @@ impl Schedule {
             alphas_cumprod[t] = prod;
             prev = next;
         }
-        Schedule {
-            alphas_cumprod,
-            betas,
-        }
+        Schedule { alphas_cumprod, betas }
     }
 
     /// `ᾱ_t` for `t` in `0..T`.
@@ -81,10 +78,9 @@ impl Schedule {
                 None
             } else {
                 let ab_next = self.alpha_bar(t_next as usize);
-                let sigma =
-                    eta * libm::sqrt((1.0 - ab_t / ab_next) * (1.0 - ab_next) / (1.0 - ab_t));
+                let sigma = eta * libm::sqrt((1.0 - ab_t / ab_next) * (1.0 - ab_next) / (1.0 - ab_t));
                 let rad = 1.0 - ab_next - sigma * sigma;
-                if !(rad >= 0.0) {
+                if rad.is_nan() || rad < 0.0 {
                     return Err(Error::InvalidConfig("eta too large: 1 - ab_next - sigma^2 < 0"));
                 }
                 Some(Update {
@@ -140,11 +136,7 @@ pub fn pairs(steps: usize) -> Result<Vec<(i32, i32), MAX_STEPS>, Error> {
     let step = (stop - start) / steps as f64;
     for i in 0..=steps {
         // numpy's linspace: start + i·step, with the end point exactly `stop`.
-        let v = if i == steps {
-            stop
-        } else {
-            start + i as f64 * step
-        };
+        let v = if i == steps { stop } else { start + i as f64 * step };
         let _ = times.push(v as i32); // `as` truncates toward zero, like int()
     }
     let mut out = Vec::new();

@@ -36,7 +36,7 @@ pub fn reduce(disparity: &[f32], grid: Grid, maxdisp: usize, out: &mut [f32]) ->
 #[inline]
 pub fn bins(d: f32, levels: usize) -> (usize, f32, f32) {
     let top = (levels - 1) as f32;
-    if !(d < top) {
+    if d.is_nan() || d >= top {
         // Also catches NaN: saturate rather than index out of range.
         return (levels - 1, 1.0, 0.0);
     }

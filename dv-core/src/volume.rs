@@ -61,9 +61,11 @@ impl Recipe {
             return Err(Error::Dimensions("volume recipe has no channels"));
         }
         if (self.groups == 0) != (self.gwc_features == 0) {
-            return Err(Error::Dimensions("groups and correlation features must both be zero or both non-zero"));
+            return Err(Error::Dimensions(
+                "groups and correlation features must both be zero or both non-zero",
+            ));
         }
-        if self.groups != 0 && self.gwc_features % self.groups != 0 {
+        if self.groups != 0 && !self.gwc_features.is_multiple_of(self.groups) {
             return Err(Error::Dimensions("correlation features are not a multiple of groups"));
         }
         Ok(())
@@ -101,7 +103,7 @@ pub fn build<T: Element>(recipe: &Recipe, feats: &Features<'_>, levels: usize, o
         return Err(Error::Dimensions("levels must be non-zero"));
     }
     out.fill(T::default());
-    let per_group = if recipe.groups == 0 { 0 } else { recipe.gwc_features / recipe.groups };
+    let per_group = recipe.gwc_features.checked_div(recipe.groups).unwrap_or(0);
     let channel_len = levels * plane;
     for g in 0..recipe.groups {
         let dst = &mut out[g * channel_len..][..channel_len];

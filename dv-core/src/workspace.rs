@@ -18,7 +18,7 @@ pub struct Workspace<'a, const L: usize> {
     pub(crate) reduced_base: &'a mut [f32],
     pub(crate) reliable: &'a mut [f32],
     pub(crate) base: &'a mut [f32],
-    pub(crate) disparity: &'a mut [f32],
+    pub(crate) step_disparity: &'a mut [f32],
     pub(crate) uncertainty: &'a mut [f32],
     pub(crate) output: &'a mut [f32],
 }
@@ -58,7 +58,7 @@ impl<'a, const L: usize> Workspace<'a, L> {
         let (reduced_base, rest) = rest.split_at_mut(n6);
         let (reliable, rest) = rest.split_at_mut(n7);
         let (base, rest) = rest.split_at_mut(n8);
-        let (disparity, rest) = rest.split_at_mut(n9);
+        let (step_disparity, rest) = rest.split_at_mut(n9);
         let (uncertainty, output) = rest.split_at_mut(n10);
         Ok(Workspace {
             grid,
@@ -71,7 +71,7 @@ impl<'a, const L: usize> Workspace<'a, L> {
             reduced_base,
             reliable,
             base,
-            disparity,
+            step_disparity,
             uncertainty,
             output,
         })

@@ -13,7 +13,12 @@ fn schedule_matches_vectors() {
     let betas = flat(&v["betas"]);
     assert_eq!(ab.len(), schedule::T);
     for t in 0..schedule::T {
-        assert!(rel(s.alpha_bar(t), ab[t]) < 1e-12, "alpha_bar[{t}] {} vs {}", s.alpha_bar(t), ab[t]);
+        assert!(
+            rel(s.alpha_bar(t), ab[t]) < 1e-12,
+            "alpha_bar[{t}] {} vs {}",
+            s.alpha_bar(t),
+            ab[t]
+        );
         assert!(rel(s.beta(t), betas[t]) < 1e-12, "beta[{t}]");
     }
     // The check values quoted in DESIGN §1.1.
@@ -40,7 +45,12 @@ fn ddim_matches_vectors() {
                 Some(u) => {
                     assert!(rel(u.sqrt_ab_next, w["sqrt_ab_next"].as_f64().expect("f")) < 1e-12);
                     assert!(rel(u.sigma, w["sigma"].as_f64().expect("f")) < 1e-12);
-                    assert!(rel(u.c, w["c"].as_f64().expect("f")) < 1e-10, "c for S={n}: {} vs {}", u.c, w["c"]);
+                    assert!(
+                        rel(u.c, w["c"].as_f64().expect("f")) < 1e-10,
+                        "c for S={n}: {} vs {}",
+                        u.c,
+                        w["c"]
+                    );
                 }
             }
         }
@@ -105,8 +115,18 @@ fn regress_matches_vectors() {
         let mut u = vec![0.0; grid.pixels()];
         regress::regress::<48>(&cost, grid, &mut d, &mut u).expect("regress");
         for i in 0..d.len() {
-            assert!((d[i] as f64 - want_d[i]).abs() < 1e-4, "case {n} d[{i}] {} vs {}", d[i], want_d[i]);
-            assert!((u[i] as f64 - want_u[i]).abs() < 1e-4, "case {n} u[{i}] {} vs {}", u[i], want_u[i]);
+            assert!(
+                (d[i] as f64 - want_d[i]).abs() < 1e-4,
+                "case {n} d[{i}] {} vs {}",
+                d[i],
+                want_d[i]
+            );
+            assert!(
+                (u[i] as f64 - want_u[i]).abs() < 1e-4,
+                "case {n} u[{i}] {} vs {}",
+                u[i],
+                want_u[i]
+            );
         }
     }
 }

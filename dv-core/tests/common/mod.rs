@@ -36,7 +36,13 @@ pub struct Toy {
 
 impl Toy {
     pub fn new(target: Vec<f32>) -> Self {
-        Toy { target, kappa: 0.5, gain: 0.0, base_offset: 0.0, calls: 0 }
+        Toy {
+            target,
+            kappa: 0.5,
+            gain: 0.0,
+            base_offset: 0.0,
+            calls: 0,
+        }
     }
     fn fill(&self, cells: usize, cost: &mut [f32], offset: f32) {
         for (i, c) in cost.iter_mut().enumerate() {

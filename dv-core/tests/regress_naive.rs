@@ -1,0 +1,105 @@
+//! The fused regression against a naive reference written here: materialised trilinear
+//! upsampling (PyTorch `align_corners=False`, source coordinates below 0 clamped to 0, the
+//! upper tap clamped to the edge), softmax over disparity, expectation — all in f64.
+//! Tolerance: 1e-4 px on disparity and uncertainty (DESIGN §3).
+
+use dv_core::{regress, Grid};
+use proptest::prelude::*;
+
+const L: usize = 48;
+const D: usize = 4 * L;
+
+/// PyTorch's linear source index for an output index.
+fn src(i: usize, n_in: usize, n_out: usize) -> (usize, usize, f64) {
+    let s = ((i as f64 + 0.5) * (n_in as f64 / n_out as f64) - 0.5).max(0.0);
+    let i0 = (s.floor() as usize).min(n_in - 1);
+    let i1 = if i0 < n_in - 1 { i0 + 1 } else { i0 };
+    (i0, i1, s - i0 as f64)
+}
+
+fn naive(cost: &[f32], h: usize, w: usize) -> (Vec<f64>, Vec<f64>) {
+    let (hh, ww) = (4 * h, 4 * w);
+    let at = |l: usize, y: usize, x: usize| cost[(l * h + y) * w + x] as f64;
+    let mut up = vec![0.0f64; D * hh * ww];
+    for dd in 0..D {
+        let (l0, l1, fl) = src(dd, L, D);
+        for y in 0..hh {
+            let (y0, y1, fy) = src(y, h, hh);
+            for x in 0..ww {
+                let (x0, x1, fx) = src(x, w, ww);
+                let plane = |l| {
+                    let r0 = (1.0 - fx) * at(l, y0, x0) + fx * at(l, y0, x1);
+                    let r1 = (1.0 - fx) * at(l, y1, x0) + fx * at(l, y1, x1);
+                    (1.0 - fy) * r0 + fy * r1
+                };
+                up[(dd * hh + y) * ww + x] = (1.0 - fl) * plane(l0) + fl * plane(l1);
+            }
+        }
+    }
+    let (mut disp, mut unc) = (vec![0.0; hh * ww], vec![0.0; hh * ww]);
+    for p in 0..hh * ww {
+        let z: Vec<f64> = (0..D).map(|dd| up[dd * hh * ww + p]).collect();
+        let m = z.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let e: Vec<f64> = z.iter().map(|v| (v - m).exp()).collect();
+        let s: f64 = e.iter().sum();
+        let d: f64 = e.iter().enumerate().map(|(k, v)| k as f64 * v).sum::<f64>() / s;
+        let u: f64 = e.iter().enumerate().map(|(k, v)| (k as f64 - d).abs() * v).sum::<f64>() / s;
+        disp[p] = d;
+        unc[p] = u;
+    }
+    (disp, unc)
+}
+
+fn check(cost: &[f32], h: usize, w: usize) -> Result<(), TestCaseError> {
+    let grid = Grid::new(h, w).unwrap();
+    let (mut d, mut u) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
+    regress::regress::<L>(cost, grid, &mut d, &mut u).unwrap();
+    let (nd, nu) = naive(cost, h, w);
+    for p in 0..d.len() {
+        prop_assert!(d[p].is_finite() && u[p].is_finite(), "non-finite at {p}");
+        prop_assert!((d[p] as f64 - nd[p]).abs() < 1e-4, "d[{p}] {} vs {}", d[p], nd[p]);
+        prop_assert!((u[p] as f64 - nu[p]).abs() < 1e-4, "u[{p}] {} vs {}", u[p], nu[p]);
+    }
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+    #[test]
+    fn matches_naive_on_random_costs(
+        h in 1usize..4, w in 1usize..4,
+        scale in prop::sample::select(vec![0.1f32, 1.0, 8.0, 60.0]),
+        seed in any::<u64>(),
+    ) {
+        let mut rng = dv_core::Pcg32::new(seed);
+        let cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
+        check(&cost, h, w)?;
+    }
+
+    /// Sharp single peaks (the trained network's usual output) at random bins.
+    #[test]
+    fn matches_naive_on_peaked_costs(peak in 0usize..L, height in 1.0f32..400.0) {
+        let cost: Vec<f32> = (0..L * 2 * 2).map(|i| if i / 4 == peak { height } else { 0.0 }).collect();
+        check(&cost, 2, 2)?;
+    }
+}
+
+#[test]
+fn extreme_logits_stay_finite_and_exact() {
+    let (h, w) = (2, 3);
+    for scale in [1e3f32, 1e4, 1e30, 3e38] {
+        let mut rng = dv_core::Pcg32::new(scale.to_bits() as u64);
+        let cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
+        check(&cost, h, w).unwrap_or_else(|e| panic!("scale {scale}: {e}"));
+    }
+    // One huge logit among very negative ones, and the all-equal cost (uniform: d = 95.5).
+    let mut cost = vec![-3e38f32; L * h * w];
+    cost[17 * h * w] = 3e38;
+    check(&cost, h, w).unwrap();
+    let flat = vec![5.0f32; L * h * w];
+    check(&flat, h, w).unwrap();
+    let grid = Grid::new(h, w).unwrap();
+    let (mut d, mut u) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
+    regress::regress::<L>(&flat, grid, &mut d, &mut u).unwrap();
+    assert!(d.iter().all(|&v| (v - 95.5).abs() < 1e-4));
+}
