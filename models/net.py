@@ -157,6 +157,11 @@ class Aggregator(nn.Module):
         self.head = nn.Sequential(conv3d_bn(8, 8), nn.Conv3d(8, 1, 3, 1, 1))
 
     def forward(self, volume: torch.Tensor, filt: torch.Tensor | None = None) -> torch.Tensor:
+        """Cost [B,L,h,w]."""
+        return self.cost5d(volume, filt)[:, 0]  # index, never squeeze (DESIGN §8)
+
+    def cost5d(self, volume: torch.Tensor, filt: torch.Tensor | None = None) -> torch.Tensor:
+        """Cost [B,1,L,h,w] (the exported graph's output)."""
         v = volume if filt is None else volume * filt
         a = self.down1(v)
         a = self.mid1(a)
@@ -164,7 +169,7 @@ class Aggregator(nn.Module):
         a = F.relu(self.up2(b) + a)
         a = self.mid3(a)
         x = F.relu(self.up1(a) + self.skip(v))
-        return self.head(x)[:, 0]  # [B,L,h,w]; index, never squeeze (DESIGN §8)
+        return self.head(x)
 
 
 def sinusoidal(t: torch.Tensor, dim: int = LEVELS) -> torch.Tensor:

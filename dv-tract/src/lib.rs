@@ -1,7 +1,8 @@
 //! # dv-tract
 //!
 //! The runtime that loads a DiffuVolume model bundle (DESIGN §4) and runs it through tract,
-//! driving the [`dv_core`] sampler. **Not implemented yet** (issue 4): this crate currently
-//! only re-exports `dv-core` so the workspace layout is in place.
+//! driving the [`dv_core`] sampler. Work in progress (issue 4).
 
 pub use dv_core;
+#[cfg(feature = "onnx")]
+pub use tract_onnx;

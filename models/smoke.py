@@ -1,0 +1,41 @@
+"""CI smoke test of the whole recipe at a tiny size: generate a few scenes, train the base and
+the DV stage for 2 iterations each, export, and check every exported graph against PyTorch in
+onnxruntime (max abs diff printed; fails above 1e-3).
+
+    python -m models.smoke --out /tmp/dv-smoke
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+
+from . import export, synth
+
+
+def main() -> None:
+    """Command line (see module docs)."""
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--out", default="/tmp/dv-smoke")
+    a = p.parse_args()
+    shutil.rmtree(a.out, ignore_errors=True)
+    os.makedirs(a.out)
+    synth.write_split("test", 3, f"{a.out}/data", 64, 128)
+    assert len(os.listdir(f"{a.out}/data")) == 3
+    common = ["--out", f"{a.out}/run", "--iters", "2", "--height", "64", "--width", "128", "--pool", "4", "--batch", "2", "--log-every", "1"]
+    for stage in ("base", "dv"):
+        subprocess.run([sys.executable, "-m", "models.train", "--stage", stage, *common], check=True)
+    diffs = export.export(f"{a.out}/run/dv.pt", f"{a.out}/bundle")
+    for k, v in diffs.items():
+        print(f"onnxruntime vs PyTorch, {k}: max abs diff {v:.3g}")
+    bad = {k: v for k, v in diffs.items() if not v < 1e-3}
+    if bad:
+        sys.exit(f"exported graphs disagree with PyTorch: {bad}")
+    print("smoke test passed")
+
+
+if __name__ == "__main__":
+    main()
