@@ -4,7 +4,8 @@ and a full DiffuVolume chain with its noise draws recorded (DESIGN §1.4 order).
     python -m models.fixtures --ckpt models/runs/ref/dv.pt --out tests/fixtures
 
 Files (little-endian f32 ``.npy`` unless noted):
-``left.png``, ``right.png`` (uint8 RGB, already a multiple of the pad size), ``gwc_left`` …
+``left.png``, ``right.png`` (uint8 RGB, already a multiple of the pad size),
+``left_normalised``, ``right_normalised`` ``[1,3,H,W]``, ``gwc_left`` …
 ``cat_right`` (encoder outputs ``[1,F,h,w]``), ``volume`` ``[1,C,L,h,w]``, ``base_cost``
 ``[1,1,L,h,w]``, ``filter_probe`` and ``aggregator_cost`` (the aggregator on a fixed filter),
 ``base_disparity`` ``[H,W]``, ``noise_NN`` (the recorded draws, ``[L,h,w]`` each, in order),
@@ -45,6 +46,7 @@ def main() -> None:
         lt = net.normalise(torch.from_numpy(s.left)[None])
         rt = net.normalise(torch.from_numpy(s.right)[None])
         save("left_normalised", lt)
+        save("right_normalised", rt)
         feats = m.encoder(lt, rt)
         for name, t in zip(["gwc_left", "gwc_right", "cat_left", "cat_right"], feats):
             save(name, t)

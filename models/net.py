@@ -123,7 +123,7 @@ class Encoder(nn.Module):
 
     def __init__(self) -> None:
         super().__init__()
-        self.stem = nn.Sequential(conv_bn(3, 16, s=2), conv_bn(16, 16), conv_bn(16, 32, s=2))
+        self.stem = nn.Sequential(conv_bn(3, 16, s=2), conv_bn(16, 32, s=2))
         self.res = nn.Sequential(ResBlock(32), ResBlock(32))
         self.gwc = nn.Conv2d(32, GWC_FEATURES, 1)
         self.cat = nn.Conv2d(32, CAT_FEATURES, 1)
@@ -154,7 +154,8 @@ class Aggregator(nn.Module):
         self.up2 = nn.Sequential(nn.ConvTranspose3d(32, 16, 3, 2, 1, 1, bias=False), nn.BatchNorm3d(16))
         self.mid3 = conv3d_bn(16, 16)
         self.up1 = nn.Sequential(nn.ConvTranspose3d(16, 8, 3, 2, 1, 1, bias=False), nn.BatchNorm3d(8))
-        self.head = nn.Sequential(conv3d_bn(8, 8), nn.Conv3d(8, 1, 3, 1, 1))
+        # No 8→8 conv at 1/4: it alone would cost 3.2 GFLOP at 640×480 (budget: 8 per pass).
+        self.head = nn.Conv3d(8, 1, 3, 1, 1)
 
     def forward(self, volume: torch.Tensor, filt: torch.Tensor | None = None) -> torch.Tensor:
         """Cost [B,L,h,w]."""

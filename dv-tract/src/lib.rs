@@ -1,8 +1,29 @@
 //! # dv-tract
 //!
-//! The runtime that loads a DiffuVolume model bundle (DESIGN §4) and runs it through tract,
-//! driving the [`dv_core`] sampler. Work in progress (issue 4).
+//! Runs DiffuVolume model bundles (DESIGN §4) through tract and drives the [`dv_core`]
+//! sampler: bundle loading and validation ([`Bundle`]), and a frame [`Pipeline`] that pads,
+//! normalises, encodes, builds the f16 cost volume, runs the base and filtered aggregator
+//! graphs and crops the result.
+//!
+//! ```no_run
+//! use dv_tract::{Bundle, Image, Options, Pipeline};
+//! let bundle = Bundle::load("models/bundle")?;
+//! let config = bundle.default_preset().config();
+//! let mut pipeline = Pipeline::new(bundle, Options::default())?;
+//! let (w, h) = (320, 128);
+//! let (left, right) = (vec![0u8; w * h * 3], vec![0u8; w * h * 3]);
+//! let out = pipeline.run(&Image { width: w, height: h, rgb: &left }, &Image { width: w, height: h, rgb: &right }, &config, 0)?;
+//! assert_eq!(out.disparity.len(), w * h);
+//! # Ok::<(), dv_tract::Error>(())
+//! ```
 
-pub use dv_core;
+pub mod bundle;
+pub mod error;
 #[cfg(feature = "onnx")]
-pub use tract_onnx;
+pub mod pipeline;
+
+pub use bundle::{Bundle, Manifest, LEVELS};
+pub use dv_core;
+pub use error::{Error, Result};
+#[cfg(feature = "onnx")]
+pub use pipeline::{Image, Options, Output, Pipeline, Timings};

@@ -1,0 +1,346 @@
+//! Model bundles (DESIGN §4): a folder, a tar(.gz) archive of it, or the same bytes in memory.
+//! Everything is validated before use: format, files, checksums, sizes, the bias table.
+
+use crate::error::{Error, Result};
+use dv_core::config::Preset;
+use dv_core::volume::Recipe;
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::Path;
+
+/// The disparity levels this runtime is compiled for (`L`, a `dv-core` const generic).
+pub const LEVELS: usize = 48;
+
+/// The largest bundle file accepted (graphs of a Pi-class model are a few MB).
+const MAX_FILE_BYTES: u64 = 512 << 20;
+
+/// Input normalisation: RGB, `x/255`, then `(x − mean)/std`.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Normalisation {
+    /// Per-channel mean.
+    pub mean: [f32; 3],
+    /// Per-channel standard deviation.
+    pub std: [f32; 3],
+}
+
+/// The volume recipe (features form).
+#[derive(Debug, Clone, Deserialize)]
+pub struct VolumeSpec {
+    /// `features` (the only form this runtime builds itself).
+    pub form: String,
+    /// Group-wise correlation groups.
+    pub groups: usize,
+    /// Correlation features per view.
+    pub gwc_features: usize,
+    /// Concatenation features per view.
+    pub cat_features: usize,
+}
+
+/// One graph: its file and its input/output names.
+#[derive(Debug, Clone, Deserialize)]
+pub struct GraphSpec {
+    /// File name inside the bundle.
+    pub file: String,
+    /// Input names, in order.
+    pub inputs: Vec<String>,
+    /// Output names, in order.
+    pub outputs: Vec<String>,
+}
+
+/// The three graphs of a bundle.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Graphs {
+    /// Features-form encoder.
+    pub encoder: GraphSpec,
+    /// The frozen base network's aggregation.
+    pub base_aggregator: GraphSpec,
+    /// The DiffuVolume aggregation (takes `volume` and `filter`).
+    pub aggregator: GraphSpec,
+}
+
+/// Where `b(t)` lives.
+#[derive(Debug, Clone, Deserialize)]
+pub struct TimeBiasSpec {
+    /// File name inside the bundle.
+    pub file: String,
+    /// `[T, L]`.
+    pub shape: [usize; 2],
+}
+
+/// `model.toml`.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Manifest {
+    /// Bundle format version (1).
+    pub format: i64,
+    /// Model name.
+    pub name: String,
+    /// Maximum disparity (pixels, exclusive).
+    pub maxdisp: usize,
+    /// Image-to-volume downsampling (4).
+    pub downsample: usize,
+    /// Disparity levels `L`.
+    pub levels: usize,
+    /// Volume channels `C`.
+    pub channels: usize,
+    /// Diffusion steps `T`.
+    pub timesteps: usize,
+    /// Input sides must be a multiple of this (the runtime pads).
+    pub pad_multiple: usize,
+    /// The sampler preset chosen on validation data.
+    pub default_preset: String,
+    /// Training iterations of the shipped weights (informational).
+    #[serde(default)]
+    pub trained_iterations: u64,
+    /// Input normalisation.
+    pub normalisation: Normalisation,
+    /// Volume recipe.
+    pub volume: VolumeSpec,
+    /// Graph files.
+    pub graphs: Graphs,
+    /// Bias table.
+    pub time_bias: TimeBiasSpec,
+    /// SHA-256 of every file, by name.
+    pub sha256: BTreeMap<String, String>,
+}
+
+/// A validated bundle held in memory.
+#[derive(Debug, Clone)]
+pub struct Bundle {
+    manifest: Manifest,
+    files: BTreeMap<String, Vec<u8>>,
+    time_bias: Vec<[f32; LEVELS]>,
+    preset: Preset,
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+impl Bundle {
+    /// Loads a bundle folder, or a `.tar` / `.tar.gz` / `.tgz` archive of one.
+    pub fn load(path: impl AsRef<Path>) -> Result<Bundle> {
+        let path = path.as_ref();
+        let io = |source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let meta = std::fs::metadata(path).map_err(io)?;
+        if meta.is_dir() {
+            let mut files = BTreeMap::new();
+            for entry in std::fs::read_dir(path).map_err(io)? {
+                let entry = entry.map_err(io)?;
+                let p = entry.path();
+                if !p.is_file() {
+                    continue;
+                }
+                let Some(name) = p.file_name().and_then(|n| n.to_str()) else {
+                    continue;
+                };
+                let len = entry.metadata().map_err(io)?.len();
+                if len > MAX_FILE_BYTES {
+                    return Err(Error::Archive(format!("`{name}` is {len} bytes, larger than any bundle file")));
+                }
+                let data = std::fs::read(&p).map_err(|source| Error::Io { path: p.clone(), source })?;
+                files.insert(name.to_string(), data);
+            }
+            Bundle::from_files(files)
+        } else {
+            let bytes = std::fs::read(path).map_err(io)?;
+            Bundle::from_bytes(&bytes)
+        }
+    }
+
+    /// Loads a bundle from the bytes of a tar archive (gzip-compressed or not).
+    pub fn from_bytes(bytes: &[u8]) -> Result<Bundle> {
+        let mut plain = Vec::new();
+        let data: &[u8] = if bytes.starts_with(&[0x1f, 0x8b]) {
+            flate2::read::GzDecoder::new(bytes)
+                .take(4 * MAX_FILE_BYTES)
+                .read_to_end(&mut plain)
+                .map_err(|e| Error::Archive(format!("bad gzip stream: {e}")))?;
+            &plain
+        } else {
+            bytes
+        };
+        let mut files = BTreeMap::new();
+        let mut ar = tar::Archive::new(data);
+        let entries = ar.entries().map_err(|e| Error::Archive(format!("not a tar archive: {e}")))?;
+        for entry in entries {
+            let mut entry = entry.map_err(|e| Error::Archive(format!("corrupt tar entry: {e}")))?;
+            if !entry.header().entry_type().is_file() {
+                continue;
+            }
+            let path = entry.path().map_err(|e| Error::Archive(format!("bad entry name: {e}")))?;
+            // Bundles are flat; an archive of the folder puts files under one directory.
+            let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
+                continue;
+            };
+            if entry.size() > MAX_FILE_BYTES {
+                return Err(Error::Archive(format!("`{name}` is too large for a bundle file")));
+            }
+            let mut data = Vec::new();
+            entry
+                .read_to_end(&mut data)
+                .map_err(|e| Error::Archive(format!("cannot read `{name}`: {e}")))?;
+            files.insert(name, data);
+        }
+        if files.is_empty() {
+            return Err(Error::Archive("archive holds no files".into()));
+        }
+        Bundle::from_files(files)
+    }
+
+    /// Validates a bundle given as named files (`model.toml` and what it names).
+    pub fn from_files(files: BTreeMap<String, Vec<u8>>) -> Result<Bundle> {
+        let toml_bytes = files.get("model.toml").ok_or_else(|| Error::MissingFile("model.toml".into()))?;
+        let text = std::str::from_utf8(toml_bytes).map_err(|_| Error::Manifest("not UTF-8".into()))?;
+        // Check the format first, so a future bundle says so instead of "missing field".
+        let raw: toml::Table = toml::from_str(text).map_err(|e| Error::Manifest(e.message().to_string()))?;
+        match raw.get("format").and_then(|v| v.as_integer()) {
+            Some(1) => {}
+            Some(f) => return Err(Error::UnsupportedFormat(f)),
+            None => return Err(Error::Manifest("missing integer `format`".into())),
+        }
+        let manifest: Manifest = toml::from_str(text).map_err(|e| Error::Manifest(e.message().to_string()))?;
+        Self::check_sizes(&manifest)?;
+        let preset: Preset = manifest
+            .default_preset
+            .parse()
+            .map_err(|_| Error::Inconsistent(format!("unknown default_preset `{}`", manifest.default_preset)))?;
+        let g = &manifest.graphs;
+        let named = [&g.encoder.file, &g.base_aggregator.file, &g.aggregator.file, &manifest.time_bias.file];
+        for file in named {
+            let data = files.get(file.as_str()).ok_or_else(|| Error::MissingFile(file.clone()))?;
+            let expected = manifest
+                .sha256
+                .get(file.as_str())
+                .ok_or_else(|| Error::Manifest(format!("no sha256 for `{file}`")))?;
+            let actual = hex(&Sha256::digest(data));
+            if !actual.eq_ignore_ascii_case(expected) {
+                return Err(Error::Checksum {
+                    file: file.clone(),
+                    expected: expected.clone(),
+                    actual,
+                });
+            }
+        }
+        let time_bias = Self::read_bias(&manifest, &files[manifest.time_bias.file.as_str()])?;
+        Ok(Bundle {
+            manifest,
+            files,
+            time_bias,
+            preset,
+        })
+    }
+
+    fn check_sizes(m: &Manifest) -> Result<()> {
+        let bad = |s: String| Err(Error::Inconsistent(s));
+        if m.levels != LEVELS {
+            return bad(format!("levels = {}, this runtime is built for {LEVELS}", m.levels));
+        }
+        if m.downsample != dv_core::DOWNSAMPLE || m.maxdisp != m.levels * m.downsample {
+            return bad(format!(
+                "maxdisp {} must equal levels {} x downsample {} (= 4)",
+                m.maxdisp, m.levels, m.downsample
+            ));
+        }
+        if m.timesteps != dv_core::T || m.time_bias.shape != [dv_core::T, LEVELS] {
+            return bad(format!(
+                "time bias shape {:?} / timesteps {} must be [{}, {LEVELS}]",
+                m.time_bias.shape,
+                m.timesteps,
+                dv_core::T
+            ));
+        }
+        if m.volume.form != "features" {
+            return bad(format!("volume form `{}` is not supported (only `features`)", m.volume.form));
+        }
+        let recipe = Recipe {
+            groups: m.volume.groups,
+            gwc_features: m.volume.gwc_features,
+            cat_features: m.volume.cat_features,
+        };
+        if recipe.channels() != m.channels {
+            return bad(format!(
+                "channels = {} but the recipe gives groups + 2 x cat_features = {}",
+                m.channels,
+                recipe.channels()
+            ));
+        }
+        if m.volume.groups != 0 && !m.volume.gwc_features.is_multiple_of(m.volume.groups) {
+            return bad("gwc_features is not a multiple of groups".into());
+        }
+        if m.pad_multiple == 0 || !m.pad_multiple.is_multiple_of(dv_core::DOWNSAMPLE) || m.pad_multiple > 256 {
+            return bad(format!("pad_multiple {} must be a multiple of 4 up to 256", m.pad_multiple));
+        }
+        if m.normalisation.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) || m.normalisation.mean.iter().any(|v| !v.is_finite()) {
+            return bad("normalisation mean/std must be finite, std > 0".into());
+        }
+        let g = &m.graphs;
+        let io = |s: &GraphSpec, i: &[&str], o: usize| s.inputs.iter().map(String::as_str).eq(i.iter().copied()) && s.outputs.len() == o;
+        if !io(&g.encoder, &["left", "right"], 4) {
+            return bad("encoder must take [left, right] and give 4 feature maps".into());
+        }
+        if !io(&g.base_aggregator, &["volume"], 1) || !io(&g.aggregator, &["volume", "filter"], 1) {
+            return bad("aggregators must take [volume] / [volume, filter] and give one cost".into());
+        }
+        Ok(())
+    }
+
+    fn read_bias(m: &Manifest, data: &[u8]) -> Result<Vec<[f32; LEVELS]>> {
+        let file = m.time_bias.file.clone();
+        let want = dv_core::T * LEVELS * 4;
+        if data.len() != want {
+            return Err(Error::TimeBias {
+                file,
+                message: format!("{} bytes, {want} expected (f32 [1000][48])", data.len()),
+            });
+        }
+        let mut rows = vec![[0.0f32; LEVELS]; dv_core::T];
+        for (i, c) in data.chunks_exact(4).enumerate() {
+            let v = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+            if !v.is_finite() {
+                return Err(Error::TimeBias {
+                    file,
+                    message: format!("non-finite value at t = {}, bin {}", i / LEVELS, i % LEVELS),
+                });
+            }
+            rows[i / LEVELS][i % LEVELS] = v;
+        }
+        Ok(rows)
+    }
+
+    /// The manifest.
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// The bundle's default sampler preset.
+    pub fn default_preset(&self) -> Preset {
+        self.preset
+    }
+
+    /// `b(t)` rows for all `T`.
+    pub fn time_bias(&self) -> &[[f32; LEVELS]] {
+        &self.time_bias
+    }
+
+    /// The volume recipe.
+    pub fn recipe(&self) -> Recipe {
+        Recipe {
+            groups: self.manifest.volume.groups,
+            gwc_features: self.manifest.volume.gwc_features,
+            cat_features: self.manifest.volume.cat_features,
+        }
+    }
+
+    /// The bytes of a bundle file (checksummed).
+    pub fn file(&self, name: &str) -> Result<&[u8]> {
+        self.files
+            .get(name)
+            .map(Vec::as_slice)
+            .ok_or_else(|| Error::MissingFile(name.into()))
+    }
+}
