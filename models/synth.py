@@ -149,8 +149,10 @@ def _shape_mask(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return m.astype(bool)
 
 
-def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180.0) -> Scene:
-    """Render the scene with this seed at ``height``×``width``; disparities up to ``max_disp``."""
+def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180.0, photometric_strength: float = 0.35) -> Scene:
+    """Render the scene with this seed at ``height``×``width``; disparities up to ``max_disp``.
+
+    ``photometric_strength`` scales the per-view gain/gamma/noise differences (0 = identical sensors)."""
     import cv2
 
     rng = np.random.default_rng(seed)
@@ -205,11 +207,12 @@ def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180
 
     # Photometric differences between the views: gain, gamma, blur, sensor noise.
     def photometric(img: np.ndarray) -> np.ndarray:
-        img = img * rng.uniform(0.8, 1.2, 3).astype(np.float32)
-        img = np.clip(img, 0, 1) ** rng.uniform(0.8, 1.25)
+        k = photometric_strength
+        img = img * (1 + k * rng.uniform(-0.2, 0.2, 3)).astype(np.float32)
+        img = np.clip(img, 0, 1) ** (1 + k * rng.uniform(-0.2, 0.25))
         if rng.random() < 0.4:
-            img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.2))
-        img = img + rng.normal(0, rng.uniform(0, 0.03), img.shape).astype(np.float32)
+            img = cv2.GaussianBlur(img, (0, 0), 0.3 + k * rng.uniform(0, 0.9))
+        img = img + rng.normal(0, k * rng.uniform(0, 0.03), img.shape).astype(np.float32)
         return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
 
     return Scene(photometric(left), photometric(right), disp, occlusion)

@@ -164,7 +164,7 @@ fn to_vec(file: &str, v: &TValue, want: &[usize]) -> Result<Vec<f32>> {
             message: format!("output shape {:?}, expected {want:?}", v.shape()),
         });
     }
-    let view = v.to_array_view::<f32>().map_err(|e| graph_err(file, e))?;
+    let view = v.to_plain_array_view::<f32>().map_err(|e| graph_err(file, e))?;
     Ok(view.iter().copied().collect())
 }
 
@@ -355,6 +355,39 @@ impl Pipeline {
         ])
     }
 
+    /// Runs one aggregator graph on an f32 volume `[C][L][h][w]` of padded size `pw × ph`:
+    /// the base graph when `filter` is `None`, else the DiffuVolume graph. Returns the cost.
+    pub fn aggregate(&mut self, volume: &[f32], filter: Option<&[f32]>, pw: usize, ph: usize) -> Result<Vec<f32>> {
+        self.ensure_plans(pw, ph)?;
+        let grid = Grid::from_image(ph, pw)?;
+        let c = self.bundle.manifest().channels;
+        let view = VolumeView::new(VolumeData::F32(volume), c, LEVELS, grid.h(), grid.w())?;
+        let mut graphs = self.graphs(pw, ph, c, grid);
+        let mut cost = vec![0.0f32; LEVELS * grid.cells()];
+        match filter {
+            None => graphs.base(&view, &mut cost)?,
+            Some(w) => {
+                if w.len() != cost.len() {
+                    return Err(Error::Input(format!("filter has {} values, {} expected", w.len(), cost.len())));
+                }
+                graphs.filtered(&view, w, &mut cost)?
+            }
+        }
+        Ok(cost)
+    }
+
+    fn graphs(&self, pw: usize, ph: usize, channels: usize, grid: Grid) -> Graphs<'_> {
+        let g = &self.bundle.manifest().graphs;
+        Graphs {
+            plans: &self.plans[&(pw, ph)],
+            base_file: &g.base_aggregator.file,
+            agg_file: &g.aggregator.file,
+            shape: [1, channels, LEVELS, grid.h(), grid.w()],
+            base_time: Duration::ZERO,
+            passes: Vec::new(),
+        }
+    }
+
     /// One frame with the seeded PCG32 noise.
     pub fn run(&mut self, left: &Image<'_>, right: &Image<'_>, config: &Config, seed: u64) -> Result<Output> {
         self.run_with_noise(left, right, config, &mut Pcg32::new(seed))
@@ -370,7 +403,7 @@ impl Pipeline {
     ) -> Result<Output> {
         let t_start = Instant::now();
         let (pw, ph) = self.check_inputs(left, right)?;
-        let sampler = Sampler::<LEVELS>::new(config.clone(), TimeBias::new(self.bundle.time_bias())?)?;
+        config.validate()?; // before any graph work
         let mut timings = Timings {
             plan: self.ensure_plans(pw, ph)?,
             ..Timings::default()
@@ -401,15 +434,8 @@ impl Pipeline {
         let view = VolumeView::new(VolumeData::F16(&vol), recipe.channels(), LEVELS, grid.h(), grid.w())?;
 
         let t0 = Instant::now();
-        let g = &self.bundle.manifest().graphs;
-        let mut graphs = Graphs {
-            plans: &self.plans[&(pw, ph)],
-            base_file: &g.base_aggregator.file,
-            agg_file: &g.aggregator.file,
-            shape: [1, recipe.channels(), LEVELS, grid.h(), grid.w()],
-            base_time: Duration::ZERO,
-            passes: Vec::new(),
-        };
+        let sampler = Sampler::<LEVELS>::new(config.clone(), TimeBias::new(self.bundle.time_bias())?)?;
+        let mut graphs = self.graphs(pw, ph, recipe.channels(), grid);
         let mut slab = vec![0.0f32; Workspace::<LEVELS>::len(grid, config)];
         let mut ws = Workspace::<LEVELS>::new(grid, config, &mut slab)?;
         let (w0, h0) = (left.width, left.height);

@@ -40,6 +40,16 @@ fn graphs_match_pytorch() {
     let e = rel_to_range(&vol, &want_vol);
     println!("volume: max diff / range = {e:.2e}");
     assert!(e < 1e-4);
+    // Both aggregator graphs on PyTorch's volume (and its probe filter).
+    let (_, want) = read_npy("base_cost");
+    let e = rel_to_range(&p.aggregate(&want_vol, None, w, h).expect("base graph"), &want);
+    println!("base_aggregator: max diff / range = {e:.2e}");
+    assert!(e < 1e-4);
+    let (_, probe) = read_npy("filter_probe");
+    let (_, want) = read_npy("aggregator_cost");
+    let e = rel_to_range(&p.aggregate(&want_vol, Some(&probe), w, h).expect("aggregator graph"), &want);
+    println!("aggregator: max diff / range = {e:.2e}");
+    assert!(e < 1e-4);
 }
 
 #[test]

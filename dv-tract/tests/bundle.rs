@@ -1,0 +1,121 @@
+//! Bad bundles give distinct, named errors (never panics); good ones load from a folder, a
+//! tar, a tar.gz and bytes.
+
+use dv_tract::{Bundle, Error, Image, Options, Pipeline};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+fn shipped() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/bundle")
+}
+
+fn files() -> BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(shipped())
+        .expect("models/bundle")
+        .map(|e| {
+            let p = e.expect("entry").path();
+            (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).expect("read"))
+        })
+        .collect()
+}
+
+fn sha(data: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(data).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Replaces a file and fixes its checksum in model.toml, so the *content* check is what fails.
+fn with_file(name: &str, data: Vec<u8>) -> BTreeMap<String, Vec<u8>> {
+    let mut f = files();
+    let toml = String::from_utf8(f["model.toml"].clone()).unwrap();
+    let toml = toml.replace(&sha(&f[name]), &sha(&data));
+    f.insert(name.into(), data);
+    f.insert("model.toml".into(), toml.into_bytes());
+    f
+}
+
+fn with_toml(edit: impl Fn(String) -> String) -> BTreeMap<String, Vec<u8>> {
+    let mut f = files();
+    let toml = edit(String::from_utf8(f["model.toml"].clone()).unwrap());
+    f.insert("model.toml".into(), toml.into_bytes());
+    f
+}
+
+#[test]
+fn loads_folder_archives_and_bytes() {
+    let b = Bundle::load(shipped()).expect("folder");
+    assert_eq!(b.manifest().levels, 48);
+    let dir = tempfile::tempdir().unwrap();
+    let tar_path = dir.path().join("bundle.tar");
+    {
+        let mut ar = tar::Builder::new(std::fs::File::create(&tar_path).unwrap());
+        ar.append_dir_all("bundle", shipped()).unwrap();
+        ar.finish().unwrap();
+    }
+    assert!(Bundle::load(&tar_path).is_ok(), "tar");
+    let tgz = dir.path().join("bundle.tgz");
+    {
+        let gz = flate2::write::GzEncoder::new(std::fs::File::create(&tgz).unwrap(), flate2::Compression::fast());
+        let mut ar = tar::Builder::new(gz);
+        ar.append_dir_all(".", shipped()).unwrap();
+        ar.into_inner().unwrap().finish().unwrap();
+    }
+    assert!(Bundle::load(&tgz).is_ok(), "tar.gz");
+    assert!(Bundle::from_bytes(&std::fs::read(&tgz).unwrap()).is_ok(), "bytes");
+}
+
+#[test]
+fn bad_bundles_are_named_errors() {
+    let cases: Vec<(&str, BTreeMap<String, Vec<u8>>, fn(&Error) -> bool)> = vec![
+        ("missing graph", { let mut f = files(); f.remove("aggregator.onnx"); f }, |e| matches!(e, Error::MissingFile(n) if n == "aggregator.onnx")),
+        ("missing manifest", { let mut f = files(); f.remove("model.toml"); f }, |e| matches!(e, Error::MissingFile(_))),
+        ("checksum", { let mut f = files(); f.get_mut("encoder.onnx").unwrap()[100] ^= 1; f }, |e| matches!(e, Error::Checksum { file, .. } if file == "encoder.onnx")),
+        ("format 2", with_toml(|t| t.replace("format = 1", "format = 2")), |e| matches!(e, Error::UnsupportedFormat(2))),
+        ("garbage toml", with_toml(|_| "this is = = not toml".into()), |e| matches!(e, Error::Manifest(_))),
+        ("channels", with_toml(|t| t.replace("channels = 16", "channels = 17")), |e| matches!(e, Error::Inconsistent(_))),
+        ("levels", with_toml(|t| t.replace("levels = 48", "levels = 32")), |e| matches!(e, Error::Inconsistent(_))),
+        ("preset", with_toml(|t| t.replace("default_preset = \"acvnet-sceneflow\"", "default_preset = \"fast\"")), |e| matches!(e, Error::Inconsistent(_))),
+        ("nan bias", { let mut b = files()["time_bias.bin"].clone(); b[4 * 777..4 * 778].copy_from_slice(&f32::NAN.to_le_bytes()); with_file("time_bias.bin", b) }, |e| matches!(e, Error::TimeBias { .. })),
+        ("short bias", { let b = files()["time_bias.bin"][..1000].to_vec(); with_file("time_bias.bin", b) }, |e| matches!(e, Error::TimeBias { .. })),
+    ];
+    for (what, f, ok) in cases {
+        let e = Bundle::from_files(f).expect_err(what);
+        assert!(ok(&e), "{what}: unexpected {e:?}");
+        assert!(!e.to_string().is_empty());
+    }
+    assert!(matches!(Bundle::from_bytes(b"not an archive at all"), Err(Error::Archive(_))));
+    assert!(matches!(Bundle::load("/nonexistent/bundle"), Err(Error::Io { .. })));
+}
+
+#[test]
+fn corrupt_graphs_fail_at_pipeline_build() {
+    let enc = files()["encoder.onnx"].clone();
+    for (what, data) in [("truncated", enc[..enc.len() / 2].to_vec()), ("garbage", vec![0x42u8; 4096])] {
+        let b = Bundle::from_files(with_file("encoder.onnx", data)).expect("checksums fixed up");
+        let e = Pipeline::new(b, Options::default()).err().expect(what);
+        assert!(matches!(&e, Error::Graph { file, .. } if file == "encoder.onnx"), "{what}: {e:?}");
+    }
+}
+
+#[test]
+fn bad_inputs_are_refused_before_work() {
+    let mut p = Pipeline::new(Bundle::load(shipped()).unwrap(), Options { memory_limit_mb: 64, ..Options::default() }).unwrap();
+    let cfg = p.bundle().default_preset().config();
+    let px = vec![0u8; 64 * 32 * 3];
+    let a = Image { width: 64, height: 32, rgb: &px };
+    let b = Image { width: 32, height: 64, rgb: &px };
+    assert!(matches!(p.run(&a, &b, &cfg, 0), Err(Error::Input(_))), "size mismatch");
+    let short = Image { width: 64, height: 32, rgb: &px[..100] };
+    assert!(matches!(p.run(&short, &short, &cfg, 0), Err(Error::Input(_))), "not RGB");
+    let tiny = Image { width: 8, height: 8, rgb: &px[..192] };
+    assert!(matches!(p.run(&tiny, &tiny, &cfg, 0), Err(Error::Input(_))), "too small");
+    let huge = Image { width: 100_000, height: 32, rgb: &px };
+    assert!(matches!(p.run(&huge, &huge, &cfg, 0), Err(Error::Input(_))), "absurd size");
+    let big_px = vec![0u8; 2048 * 1024 * 3];
+    let big = Image { width: 2048, height: 1024, rgb: &big_px };
+    assert!(matches!(p.run(&big, &big, &cfg, 0), Err(Error::MemoryLimit { .. })), "memory limit");
+    let mut bad_cfg = cfg.clone();
+    bad_cfg.steps = 0;
+    assert!(matches!(p.run(&a, &a, &bad_cfg, 0), Err(Error::Core(_))), "config");
+    assert!(p.run(&a, &a, &cfg, 0).is_ok(), "a good pair still runs");
+}

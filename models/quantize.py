@@ -1,0 +1,86 @@
+"""int8 variants of a bundle's graphs: static QOperator quantisation of the convolutions only
+(``QLinearConv``; no ``QLinearAdd``, which tract does not run), per-channel weights,
+calibrated on validation scenes. Writes ``*.int8.onnx`` next to the float graphs and reports
+each graph's output error against the float graph in onnxruntime.
+
+    python -m models.quantize --bundle models/bundle --ckpt models/runs/ref/dv.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import numpy as np
+import torch
+
+from . import net, synth
+from .export import sha256
+from .pipeline import Model
+
+
+class _Reader:
+    """onnxruntime calibration reader over a list of feed dicts."""
+
+    def __init__(self, feeds: list[dict]):
+        self.it = iter(feeds)
+
+    def get_next(self):
+        return next(self.it, None)
+
+
+def calibration(m: Model, count: int, height: int, width: int) -> dict[str, list[dict]]:
+    """Feeds for each graph from ``count`` validation scenes."""
+    feeds: dict[str, list[dict]] = {"encoder": [], "base_aggregator": [], "aggregator": []}
+    lo = synth.SPLITS["val"][0]
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for i in range(count):
+            s = synth.render(lo + i, height, width)
+            lt = net.normalise(torch.from_numpy(s.left)[None])
+            rt = net.normalise(torch.from_numpy(s.right)[None])
+            feeds["encoder"].append({"left": lt.numpy(), "right": rt.numpy()})
+            vol = net.build_volume(*m.encoder(lt, rt))
+            feeds["base_aggregator"].append({"volume": vol.numpy()})
+            filt = torch.rand(1, 1, *vol.shape[2:], generator=gen)
+            feeds["aggregator"].append({"volume": vol.numpy(), "filter": filt.numpy()})
+    return feeds
+
+
+def main() -> None:
+    """Command line (see module docs)."""
+    import onnxruntime as ort
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bundle", default="models/bundle")
+    p.add_argument("--ckpt", default="models/runs/ref/dv.pt")
+    p.add_argument("--count", type=int, default=8)
+    a = p.parse_args()
+    m = Model(a.ckpt)
+    feeds = calibration(m, a.count, 64, 160)
+    digests = {}
+    for name, fs in feeds.items():
+        src, dst = f"{a.bundle}/{name}.onnx", f"{a.bundle}/{name}.int8.onnx"
+        # Fold the exporter's Identity-wrapped weights into initializers first.
+        pre = f"{a.bundle}/{name}.pre.onnx"
+        quant_pre_process(src, pre, skip_symbolic_shape=True)
+        quantize_static(pre, dst, _Reader(fs[:-1]), quant_format=QuantFormat.QOperator, op_types_to_quantize=["Conv"],
+                        per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        calibrate_method=CalibrationMethod.MinMax)
+        ref = ort.InferenceSession(src, providers=["CPUExecutionProvider"]).run(None, fs[-1])
+        got = ort.InferenceSession(dst, providers=["CPUExecutionProvider"]).run(None, fs[-1])
+        os.remove(pre)
+        err = max(float(np.abs(g - r).max() / (np.ptp(r) + 1e-12)) for g, r in zip(got, ref))
+        print(f"{name}: int8 vs f32 max abs diff / range = {err:.3g} (held-out calibration scene)")
+        digests[f"{name}.int8.onnx"] = sha256(dst)
+    # `[sha256]` is the manifest's last table: the int8 files' digests join it.
+    with open(f"{a.bundle}/model.toml") as f:
+        lines = [ln for ln in f if not any(ln.startswith(f'"{k}"') for k in digests)]
+    with open(f"{a.bundle}/model.toml", "w") as f:
+        f.writelines(lines + [f'"{k}" = "{v}"\n' for k, v in digests.items()])
+
+
+if __name__ == "__main__":
+    main()
