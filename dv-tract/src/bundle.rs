@@ -140,9 +140,14 @@ impl Bundle {
                 };
                 let len = entry.metadata().map_err(io)?.len();
                 if len > MAX_FILE_BYTES {
-                    return Err(Error::Archive(format!("`{name}` is {len} bytes, larger than any bundle file")));
+                    return Err(Error::Archive(format!(
+                        "`{name}` is {len} bytes, larger than any bundle file"
+                    )));
                 }
-                let data = std::fs::read(&p).map_err(|source| Error::Io { path: p.clone(), source })?;
+                let data = std::fs::read(&p).map_err(|source| Error::Io {
+                    path: p.clone(),
+                    source,
+                })?;
                 files.insert(name.to_string(), data);
             }
             Bundle::from_files(files)
@@ -166,13 +171,17 @@ impl Bundle {
         };
         let mut files = BTreeMap::new();
         let mut ar = tar::Archive::new(data);
-        let entries = ar.entries().map_err(|e| Error::Archive(format!("not a tar archive: {e}")))?;
+        let entries = ar
+            .entries()
+            .map_err(|e| Error::Archive(format!("not a tar archive: {e}")))?;
         for entry in entries {
             let mut entry = entry.map_err(|e| Error::Archive(format!("corrupt tar entry: {e}")))?;
             if !entry.header().entry_type().is_file() {
                 continue;
             }
-            let path = entry.path().map_err(|e| Error::Archive(format!("bad entry name: {e}")))?;
+            let path = entry
+                .path()
+                .map_err(|e| Error::Archive(format!("bad entry name: {e}")))?;
             // Bundles are flat; an archive of the folder puts files under one directory.
             let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
                 continue;
@@ -194,7 +203,9 @@ impl Bundle {
 
     /// Validates a bundle given as named files (`model.toml` and what it names).
     pub fn from_files(files: BTreeMap<String, Vec<u8>>) -> Result<Bundle> {
-        let toml_bytes = files.get("model.toml").ok_or_else(|| Error::MissingFile("model.toml".into()))?;
+        let toml_bytes = files
+            .get("model.toml")
+            .ok_or_else(|| Error::MissingFile("model.toml".into()))?;
         let text = std::str::from_utf8(toml_bytes).map_err(|_| Error::Manifest("not UTF-8".into()))?;
         // Check the format first, so a future bundle says so instead of "missing field".
         let raw: toml::Table = toml::from_str(text).map_err(|e| Error::Manifest(e.message().to_string()))?;
@@ -210,9 +221,16 @@ impl Bundle {
             .parse()
             .map_err(|_| Error::Inconsistent(format!("unknown default_preset `{}`", manifest.default_preset)))?;
         let g = &manifest.graphs;
-        let named = [&g.encoder.file, &g.base_aggregator.file, &g.aggregator.file, &manifest.time_bias.file];
+        let named = [
+            &g.encoder.file,
+            &g.base_aggregator.file,
+            &g.aggregator.file,
+            &manifest.time_bias.file,
+        ];
         for file in named {
-            let data = files.get(file.as_str()).ok_or_else(|| Error::MissingFile(file.clone()))?;
+            let data = files
+                .get(file.as_str())
+                .ok_or_else(|| Error::MissingFile(file.clone()))?;
             let expected = manifest
                 .sha256
                 .get(file.as_str())
@@ -255,7 +273,10 @@ impl Bundle {
             ));
         }
         if m.volume.form != "features" {
-            return bad(format!("volume form `{}` is not supported (only `features`)", m.volume.form));
+            return bad(format!(
+                "volume form `{}` is not supported (only `features`)",
+                m.volume.form
+            ));
         }
         let recipe = Recipe {
             groups: m.volume.groups,
@@ -273,13 +294,20 @@ impl Bundle {
             return bad("gwc_features is not a multiple of groups".into());
         }
         if m.pad_multiple == 0 || !m.pad_multiple.is_multiple_of(dv_core::DOWNSAMPLE) || m.pad_multiple > 256 {
-            return bad(format!("pad_multiple {} must be a multiple of 4 up to 256", m.pad_multiple));
+            return bad(format!(
+                "pad_multiple {} must be a multiple of 4 up to 256",
+                m.pad_multiple
+            ));
         }
-        if m.normalisation.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) || m.normalisation.mean.iter().any(|v| !v.is_finite()) {
+        if m.normalisation.std.iter().any(|s| !(s.is_finite() && *s > 0.0))
+            || m.normalisation.mean.iter().any(|v| !v.is_finite())
+        {
             return bad("normalisation mean/std must be finite, std > 0".into());
         }
         let g = &m.graphs;
-        let io = |s: &GraphSpec, i: &[&str], o: usize| s.inputs.iter().map(String::as_str).eq(i.iter().copied()) && s.outputs.len() == o;
+        let io = |s: &GraphSpec, i: &[&str], o: usize| {
+            s.inputs.iter().map(String::as_str).eq(i.iter().copied()) && s.outputs.len() == o
+        };
         if !io(&g.encoder, &["left", "right"], 4) {
             return bad("encoder must take [left, right] and give 4 feature maps".into());
         }

@@ -130,7 +130,12 @@ fn parse(bundle: &Bundle, spec: &GraphSpec) -> Result<InferenceModel> {
         .output_outlets()
         .map_err(|e| graph_err(&spec.file, e))?
         .iter()
-        .map(|o| model.outlet_label(*o).map(str::to_string).unwrap_or_else(|| model.node(o.node).name.clone()))
+        .map(|o| {
+            model
+                .outlet_label(*o)
+                .map(str::to_string)
+                .unwrap_or_else(|| model.node(o.node).name.clone())
+        })
         .collect();
     if outputs != spec.outputs {
         return Err(Error::Interface {
@@ -144,7 +149,8 @@ fn parse(bundle: &Bundle, spec: &GraphSpec) -> Result<InferenceModel> {
 fn plan(model: &InferenceModel, file: &str, shapes: &[&[usize]]) -> Result<Plan> {
     let mut m = model.clone();
     for (i, s) in shapes.iter().enumerate() {
-        m.set_input_fact(i, f32::fact(*s).into()).map_err(|e| graph_err(file, e))?;
+        m.set_input_fact(i, f32::fact(*s).into())
+            .map_err(|e| graph_err(file, e))?;
     }
     m.into_optimized()
         .and_then(|m| m.into_runnable())
@@ -205,7 +211,11 @@ impl Aggregator for Graphs<'_> {
     fn base(&mut self, v: &VolumeView<'_>, cost: &mut [f32]) -> Result<()> {
         let t0 = Instant::now();
         let vol = self.volume(v)?;
-        let out = self.plans.base.run(tvec![vol.into()]).map_err(|e| graph_err(self.base_file, e))?;
+        let out = self
+            .plans
+            .base
+            .run(tvec![vol.into()])
+            .map_err(|e| graph_err(self.base_file, e))?;
         self.cost(self.base_file, out, cost)?;
         self.base_time = t0.elapsed();
         Ok(())
@@ -274,7 +284,9 @@ impl Pipeline {
         }
         let (w, h) = (left.width, left.height);
         if w < 16 || h < 16 || w > MAX_SIDE || h > MAX_SIDE {
-            return Err(Error::Input(format!("{w}x{h} is outside 16..={MAX_SIDE} pixels per side")));
+            return Err(Error::Input(format!(
+                "{w}x{h} is outside 16..={MAX_SIDE} pixels per side"
+            )));
         }
         for (name, im) in [("left", left), ("right", right)] {
             if im.rgb.len() != w * h * 3 {
@@ -343,7 +355,10 @@ impl Pipeline {
         let shape = [1, 3, ph, pw];
         let out = plans
             .encoder
-            .run(tvec![tensor(&shape, left.to_vec())?.into(), tensor(&shape, right.to_vec())?.into()])
+            .run(tvec![
+                tensor(&shape, left.to_vec())?.into(),
+                tensor(&shape, right.to_vec())?.into()
+            ])
             .map_err(|e| graph_err(file, e))?;
         let v = &self.bundle.manifest().volume;
         let (h, w) = (ph / 4, pw / 4);
@@ -368,7 +383,11 @@ impl Pipeline {
             None => graphs.base(&view, &mut cost)?,
             Some(w) => {
                 if w.len() != cost.len() {
-                    return Err(Error::Input(format!("filter has {} values, {} expected", w.len(), cost.len())));
+                    return Err(Error::Input(format!(
+                        "filter has {} values, {} expected",
+                        w.len(),
+                        cost.len()
+                    )));
                 }
                 graphs.filtered(&view, w, &mut cost)?
             }

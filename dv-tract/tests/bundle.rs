@@ -14,7 +14,10 @@ fn files() -> BTreeMap<String, Vec<u8>> {
         .expect("models/bundle")
         .map(|e| {
             let p = e.expect("entry").path();
-            (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).expect("read"))
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                std::fs::read(&p).expect("read"),
+            )
         })
         .collect()
 }
@@ -66,54 +69,160 @@ fn loads_folder_archives_and_bytes() {
 
 #[test]
 fn bad_bundles_are_named_errors() {
-    let cases: Vec<(&str, BTreeMap<String, Vec<u8>>, fn(&Error) -> bool)> = vec![
-        ("missing graph", { let mut f = files(); f.remove("aggregator.onnx"); f }, |e| matches!(e, Error::MissingFile(n) if n == "aggregator.onnx")),
-        ("missing manifest", { let mut f = files(); f.remove("model.toml"); f }, |e| matches!(e, Error::MissingFile(_))),
-        ("checksum", { let mut f = files(); f.get_mut("encoder.onnx").unwrap()[100] ^= 1; f }, |e| matches!(e, Error::Checksum { file, .. } if file == "encoder.onnx")),
-        ("format 2", with_toml(|t| t.replace("format = 1", "format = 2")), |e| matches!(e, Error::UnsupportedFormat(2))),
-        ("garbage toml", with_toml(|_| "this is = = not toml".into()), |e| matches!(e, Error::Manifest(_))),
-        ("channels", with_toml(|t| t.replace("channels = 16", "channels = 17")), |e| matches!(e, Error::Inconsistent(_))),
-        ("levels", with_toml(|t| t.replace("levels = 48", "levels = 32")), |e| matches!(e, Error::Inconsistent(_))),
-        ("preset", with_toml(|t| t.replace("default_preset = \"acvnet-sceneflow\"", "default_preset = \"fast\"")), |e| matches!(e, Error::Inconsistent(_))),
-        ("nan bias", { let mut b = files()["time_bias.bin"].clone(); b[4 * 777..4 * 778].copy_from_slice(&f32::NAN.to_le_bytes()); with_file("time_bias.bin", b) }, |e| matches!(e, Error::TimeBias { .. })),
-        ("short bias", { let b = files()["time_bias.bin"][..1000].to_vec(); with_file("time_bias.bin", b) }, |e| matches!(e, Error::TimeBias { .. })),
+    type Case = (&'static str, BTreeMap<String, Vec<u8>>, fn(&Error) -> bool);
+    let cases: Vec<Case> = vec![
+        (
+            "missing graph",
+            {
+                let mut f = files();
+                f.remove("aggregator.onnx");
+                f
+            },
+            |e| matches!(e, Error::MissingFile(n) if n == "aggregator.onnx"),
+        ),
+        (
+            "missing manifest",
+            {
+                let mut f = files();
+                f.remove("model.toml");
+                f
+            },
+            |e| matches!(e, Error::MissingFile(_)),
+        ),
+        (
+            "checksum",
+            {
+                let mut f = files();
+                f.get_mut("encoder.onnx").unwrap()[100] ^= 1;
+                f
+            },
+            |e| matches!(e, Error::Checksum { file, .. } if file == "encoder.onnx"),
+        ),
+        ("format 2", with_toml(|t| t.replace("format = 1", "format = 2")), |e| {
+            matches!(e, Error::UnsupportedFormat(2))
+        }),
+        ("garbage toml", with_toml(|_| "this is = = not toml".into()), |e| {
+            matches!(e, Error::Manifest(_))
+        }),
+        (
+            "channels",
+            with_toml(|t| t.replace("channels = 16", "channels = 17")),
+            |e| matches!(e, Error::Inconsistent(_)),
+        ),
+        ("levels", with_toml(|t| t.replace("levels = 48", "levels = 32")), |e| {
+            matches!(e, Error::Inconsistent(_))
+        }),
+        (
+            "preset",
+            with_toml(|t| t.replace("default_preset = \"acvnet-sceneflow\"", "default_preset = \"fast\"")),
+            |e| matches!(e, Error::Inconsistent(_)),
+        ),
+        (
+            "nan bias",
+            {
+                let mut b = files()["time_bias.bin"].clone();
+                b[4 * 777..4 * 778].copy_from_slice(&f32::NAN.to_le_bytes());
+                with_file("time_bias.bin", b)
+            },
+            |e| matches!(e, Error::TimeBias { .. }),
+        ),
+        (
+            "short bias",
+            {
+                let b = files()["time_bias.bin"][..1000].to_vec();
+                with_file("time_bias.bin", b)
+            },
+            |e| matches!(e, Error::TimeBias { .. }),
+        ),
     ];
     for (what, f, ok) in cases {
         let e = Bundle::from_files(f).expect_err(what);
         assert!(ok(&e), "{what}: unexpected {e:?}");
         assert!(!e.to_string().is_empty());
     }
-    assert!(matches!(Bundle::from_bytes(b"not an archive at all"), Err(Error::Archive(_))));
+    assert!(matches!(
+        Bundle::from_bytes(b"not an archive at all"),
+        Err(Error::Archive(_))
+    ));
     assert!(matches!(Bundle::load("/nonexistent/bundle"), Err(Error::Io { .. })));
 }
 
 #[test]
 fn corrupt_graphs_fail_at_pipeline_build() {
     let enc = files()["encoder.onnx"].clone();
-    for (what, data) in [("truncated", enc[..enc.len() / 2].to_vec()), ("garbage", vec![0x42u8; 4096])] {
+    for (what, data) in [
+        ("truncated", enc[..enc.len() / 2].to_vec()),
+        ("garbage", vec![0x42u8; 4096]),
+    ] {
         let b = Bundle::from_files(with_file("encoder.onnx", data)).expect("checksums fixed up");
         let e = Pipeline::new(b, Options::default()).err().expect(what);
-        assert!(matches!(&e, Error::Graph { file, .. } if file == "encoder.onnx"), "{what}: {e:?}");
+        assert!(
+            matches!(&e, Error::Graph { file, .. } if file == "encoder.onnx"),
+            "{what}: {e:?}"
+        );
     }
 }
 
 #[test]
 fn bad_inputs_are_refused_before_work() {
-    let mut p = Pipeline::new(Bundle::load(shipped()).unwrap(), Options { memory_limit_mb: 64, ..Options::default() }).unwrap();
+    let mut p = Pipeline::new(
+        Bundle::load(shipped()).unwrap(),
+        Options {
+            memory_limit_mb: 64,
+            ..Options::default()
+        },
+    )
+    .unwrap();
     let cfg = p.bundle().default_preset().config();
     let px = vec![0u8; 64 * 32 * 3];
-    let a = Image { width: 64, height: 32, rgb: &px };
-    let b = Image { width: 32, height: 64, rgb: &px };
+    let a = Image {
+        width: 64,
+        height: 32,
+        rgb: &px,
+    };
+    let b = Image {
+        width: 32,
+        height: 64,
+        rgb: &px,
+    };
     assert!(matches!(p.run(&a, &b, &cfg, 0), Err(Error::Input(_))), "size mismatch");
-    let short = Image { width: 64, height: 32, rgb: &px[..100] };
-    assert!(matches!(p.run(&short, &short, &cfg, 0), Err(Error::Input(_))), "not RGB");
-    let tiny = Image { width: 8, height: 8, rgb: &px[..192] };
-    assert!(matches!(p.run(&tiny, &tiny, &cfg, 0), Err(Error::Input(_))), "too small");
-    let huge = Image { width: 100_000, height: 32, rgb: &px };
-    assert!(matches!(p.run(&huge, &huge, &cfg, 0), Err(Error::Input(_))), "absurd size");
+    let short = Image {
+        width: 64,
+        height: 32,
+        rgb: &px[..100],
+    };
+    assert!(
+        matches!(p.run(&short, &short, &cfg, 0), Err(Error::Input(_))),
+        "not RGB"
+    );
+    let tiny = Image {
+        width: 8,
+        height: 8,
+        rgb: &px[..192],
+    };
+    assert!(
+        matches!(p.run(&tiny, &tiny, &cfg, 0), Err(Error::Input(_))),
+        "too small"
+    );
+    let huge = Image {
+        width: 100_000,
+        height: 32,
+        rgb: &px,
+    };
+    assert!(
+        matches!(p.run(&huge, &huge, &cfg, 0), Err(Error::Input(_))),
+        "absurd size"
+    );
     let big_px = vec![0u8; 2048 * 1024 * 3];
-    let big = Image { width: 2048, height: 1024, rgb: &big_px };
-    assert!(matches!(p.run(&big, &big, &cfg, 0), Err(Error::MemoryLimit { .. })), "memory limit");
+    let big = Image {
+        width: 2048,
+        height: 1024,
+        rgb: &big_px,
+    };
+    assert!(
+        matches!(p.run(&big, &big, &cfg, 0), Err(Error::MemoryLimit { .. })),
+        "memory limit"
+    );
     let mut bad_cfg = cfg.clone();
     bad_cfg.steps = 0;
     assert!(matches!(p.run(&a, &a, &bad_cfg, 0), Err(Error::Core(_))), "config");

@@ -25,12 +25,22 @@ pub fn read_npy(name: &str) -> (Vec<usize>, Vec<f32>) {
     assert_eq!(&bytes[..6], b"\x93NUMPY", "{name}: not an npy file");
     let (hlen, start) = match bytes[6] {
         1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
-        _ => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
+        _ => (
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+            12,
+        ),
     };
     let header = std::str::from_utf8(&bytes[start..start + hlen]).expect("npy header");
-    assert!(header.contains("'descr': '<f4'"), "{name}: not little-endian f32: {header}");
+    assert!(
+        header.contains("'descr': '<f4'"),
+        "{name}: not little-endian f32: {header}"
+    );
     assert!(header.contains("'fortran_order': False"), "{name}: not C order");
-    let shape_txt = header.split("'shape': (").nth(1).and_then(|s| s.split(')').next()).expect("shape");
+    let shape_txt = header
+        .split("'shape': (")
+        .nth(1)
+        .and_then(|s| s.split(')').next())
+        .expect("shape");
     let shape: Vec<usize> = shape_txt.split(',').filter_map(|s| s.trim().parse().ok()).collect();
     let data: Vec<f32> = bytes[start + hlen..]
         .chunks_exact(4)
@@ -43,7 +53,9 @@ pub fn read_npy(name: &str) -> (Vec<usize>, Vec<f32>) {
 /// Max |a − b| over the range of `b` (the "relative to range" of the parity targets).
 pub fn rel_to_range(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    let (lo, hi) = b.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
+    let (lo, hi) = b
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
     let max = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
     max / (hi - lo).max(1e-12)
 }

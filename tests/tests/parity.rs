@@ -34,7 +34,14 @@ fn graphs_match_pytorch() {
     }
     // The volume dv-core builds from them equals PyTorch's build_volume.
     let (_, want_vol) = read_npy("volume");
-    let f = Features { gwc_left: &feats[0], gwc_right: &feats[1], cat_left: &feats[2], cat_right: &feats[3], h: h / 4, w: w / 4 };
+    let f = Features {
+        gwc_left: &feats[0],
+        gwc_right: &feats[1],
+        cat_left: &feats[2],
+        cat_right: &feats[3],
+        h: h / 4,
+        w: w / 4,
+    };
     let mut vol = vec![0.0f32; want_vol.len()];
     build(&recipe, &f, 48, &mut vol).expect("volume");
     let e = rel_to_range(&vol, &want_vol);
@@ -47,7 +54,10 @@ fn graphs_match_pytorch() {
     assert!(e < 1e-4);
     let (_, probe) = read_npy("filter_probe");
     let (_, want) = read_npy("aggregator_cost");
-    let e = rel_to_range(&p.aggregate(&want_vol, Some(&probe), w, h).expect("aggregator graph"), &want);
+    let e = rel_to_range(
+        &p.aggregate(&want_vol, Some(&probe), w, h).expect("aggregator graph"),
+        &want,
+    );
     println!("aggregator: max diff / range = {e:.2e}");
     assert!(e < 1e-4);
 }
@@ -55,9 +65,27 @@ fn graphs_match_pytorch() {
 #[test]
 fn base_and_full_chain_match_pytorch() {
     let bundle = Bundle::load(bundle_dir()).expect("bundle");
-    let mut p = Pipeline::new(bundle, Options { keep_steps: true, ..Options::default() }).expect("pipeline");
+    let mut p = Pipeline::new(
+        bundle,
+        Options {
+            keep_steps: true,
+            ..Options::default()
+        },
+    )
+    .expect("pipeline");
     let (w, h, l, r) = pair();
-    let (li, ri) = (Image { width: w, height: h, rgb: &l }, Image { width: w, height: h, rgb: &r });
+    let (li, ri) = (
+        Image {
+            width: w,
+            height: h,
+            rgb: &l,
+        },
+        Image {
+            width: w,
+            height: h,
+            rgb: &r,
+        },
+    );
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(fixtures_dir().join("fixtures.json")).expect("fixtures.json"))
             .expect("json");
@@ -67,7 +95,9 @@ fn base_and_full_chain_match_pytorch() {
         noise.extend(read_npy(&format!("noise_{i:02}")).1);
     }
     let config = Preset::AcvnetSceneflow.config();
-    let out = p.run_with_noise(&li, &ri, &config, &mut Replay::new(&noise)).expect("run");
+    let out = p
+        .run_with_noise(&li, &ri, &config, &mut Replay::new(&noise))
+        .expect("run");
     let (_, base) = read_npy("base_disparity");
     let eb = mean_abs(&out.base, &base);
     println!("base disparity: mean |diff| = {eb:.2e} px");
