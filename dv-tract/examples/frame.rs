@@ -34,18 +34,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .collect()
     };
     let (l, r) = (crop(20), crop(0));
-    let (li, ri) = (
-        Image {
-            width: w,
-            height: h,
-            rgb: &l,
-        },
-        Image {
-            width: w,
-            height: h,
-            rgb: &r,
-        },
-    );
+    let (li, ri) = (Image::new(w, h, &l), Image::new(w, h, &r));
     println!(
         "{w}x{h}, preset {}, {frames} frames after a warm-up frame",
         p.bundle().default_preset()

@@ -12,7 +12,7 @@
 //! let mut pipeline = Pipeline::new(bundle, Options::default())?;
 //! let (w, h) = (320, 128);
 //! let (left, right) = (vec![0u8; w * h * 3], vec![0u8; w * h * 3]);
-//! let out = pipeline.run(&Image { width: w, height: h, rgb: &left }, &Image { width: w, height: h, rgb: &right }, &config, 0)?;
+//! let out = pipeline.run(&Image::new(w, h, &left), &Image::new(w, h, &right), &config, 0)?;
 //! assert_eq!(out.disparity.len(), w * h);
 //! # Ok::<(), dv_tract::Error>(())
 //! ```

@@ -24,6 +24,13 @@ pub struct Image<'a> {
     pub rgb: &'a [u8],
 }
 
+impl<'a> Image<'a> {
+    /// An image of `width × height` RGB8 pixels (checked when a frame runs).
+    pub fn new(width: usize, height: usize, rgb: &'a [u8]) -> Self {
+        Image { width, height, rgb }
+    }
+}
+
 /// Runtime options.
 #[derive(Debug, Clone)]
 pub struct Options {

@@ -175,50 +175,26 @@ fn bad_inputs_are_refused_before_work() {
     .unwrap();
     let cfg = p.bundle().default_preset().config();
     let px = vec![0u8; 64 * 32 * 3];
-    let a = Image {
-        width: 64,
-        height: 32,
-        rgb: &px,
-    };
-    let b = Image {
-        width: 32,
-        height: 64,
-        rgb: &px,
-    };
+    let a = Image::new(64, 32, &px);
+    let b = Image::new(32, 64, &px);
     assert!(matches!(p.run(&a, &b, &cfg, 0), Err(Error::Input(_))), "size mismatch");
-    let short = Image {
-        width: 64,
-        height: 32,
-        rgb: &px[..100],
-    };
+    let short = Image::new(64, 32, &px[..100]);
     assert!(
         matches!(p.run(&short, &short, &cfg, 0), Err(Error::Input(_))),
         "not RGB"
     );
-    let tiny = Image {
-        width: 8,
-        height: 8,
-        rgb: &px[..192],
-    };
+    let tiny = Image::new(8, 8, &px[..192]);
     assert!(
         matches!(p.run(&tiny, &tiny, &cfg, 0), Err(Error::Input(_))),
         "too small"
     );
-    let huge = Image {
-        width: 100_000,
-        height: 32,
-        rgb: &px,
-    };
+    let huge = Image::new(100_000, 32, &px);
     assert!(
         matches!(p.run(&huge, &huge, &cfg, 0), Err(Error::Input(_))),
         "absurd size"
     );
     let big_px = vec![0u8; 2048 * 1024 * 3];
-    let big = Image {
-        width: 2048,
-        height: 1024,
-        rgb: &big_px,
-    };
+    let big = Image::new(2048, 1024, &big_px);
     assert!(
         matches!(p.run(&big, &big, &cfg, 0), Err(Error::MemoryLimit { .. })),
         "memory limit"

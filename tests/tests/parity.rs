@@ -74,18 +74,7 @@ fn base_and_full_chain_match_pytorch() {
     )
     .expect("pipeline");
     let (w, h, l, r) = pair();
-    let (li, ri) = (
-        Image {
-            width: w,
-            height: h,
-            rgb: &l,
-        },
-        Image {
-            width: w,
-            height: h,
-            rgb: &r,
-        },
-    );
+    let (li, ri) = (Image::new(w, h, &l), Image::new(w, h, &r));
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(fixtures_dir().join("fixtures.json")).expect("fixtures.json"))
             .expect("json");
