@@ -28,9 +28,7 @@ def evaluate(model: Model, methods: list[str], split: str, count: int, height: i
     if with_sgbm:
         with open(sgbm.PARAMS_FILE) as f:
             params = json.load(f)
-    lo = synth.SPLITS[split][0]
-    for i in range(count):
-        s = synth.render(lo + i, height, width)
+    for i, s in enumerate(synth.scenes(split, count, height, width)):
         for m in methods:
             t0 = time.perf_counter()
             d = model.run(s.left, s.right, m, seed=seed + i)

@@ -69,11 +69,8 @@ def run_sgbm(left: np.ndarray, right: np.ndarray, block: int, p1: int, p2: int, 
 def evaluate_split(split: str, count: int, params: dict, height: int, width: int) -> dict:
     """Mean metrics of SGBM with ``params`` over ``count`` scenes of ``split``."""
     acc = metrics.Mean()
-    lo = synth.SPLITS[split][0]
-    for i in range(count):
-        s = synth.render(lo + i, height, width)
-        d = run_sgbm(s.left, s.right, **params)
-        acc.add(metrics.evaluate(d, s.disparity))
+    for s in synth.scenes(split, count, height, width):
+        acc.add(metrics.evaluate(run_sgbm(s.left, s.right, **params), s.disparity))
     return acc.mean()
 
 

@@ -218,6 +218,15 @@ def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180
     return Scene(photometric(left), photometric(right), disp, occlusion)
 
 
+def scenes(split: str, count: int, height: int = 128, width: int = 320):
+    """The first ``count`` scenes of a split, in seed order."""
+    lo, hi = SPLITS[split]
+    if count > hi - lo:
+        raise ValueError(f"split {split} has {hi - lo} seeds")
+    for seed in range(lo, lo + count):
+        yield render(seed, height, width)
+
+
 def write_pfm(path: str, data: np.ndarray) -> None:
     """Little-endian PFM, rows bottom-to-top (DESIGN §6)."""
     h, w = data.shape
@@ -241,10 +250,7 @@ def write_split(split: str, count: int, out: str, height: int, width: int) -> No
     ``NNNN/left.png``, ``NNNN/right.png``, ``NNNN/disp.pfm``, ``NNNN/occlusion.png``."""
     from PIL import Image
 
-    lo, hi = SPLITS[split]
-    assert count <= hi - lo
-    for i in range(count):
-        s = render(lo + i, height, width)
+    for i, s in enumerate(scenes(split, count, height, width)):
         d = os.path.join(out, f"{i:04d}")
         os.makedirs(d, exist_ok=True)
         Image.fromarray(s.left).save(os.path.join(d, "left.png"))
