@@ -56,10 +56,7 @@ def main() -> None:
     """Command line (see module docs)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ckpt", default="models/runs/ref/dv.pt")
-    p.add_argument("--split", default="test", choices=synth.SPLITS)
-    p.add_argument("--count", type=int, default=50)
-    p.add_argument("--height", type=int, default=128)
-    p.add_argument("--width", type=int, default=320)
+    synth.add_split_args(p, 50)
     p.add_argument("--methods", default="base,acvnet-sceneflow,no-iteration")
     p.add_argument("--no-sgbm", action="store_true")
     p.add_argument("--choose-preset", action="store_true", help="evaluate every preset; print the best by EPE")

@@ -78,10 +78,7 @@ def main() -> None:
     """Command line (see module docs)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tune", action="store_true")
-    p.add_argument("--split", default="test", choices=synth.SPLITS)
-    p.add_argument("--count", type=int, default=50)
-    p.add_argument("--height", type=int, default=128)
-    p.add_argument("--width", type=int, default=320)
+    synth.add_split_args(p, 50)
     a = p.parse_args()
     if a.tune:
         best = None

@@ -281,13 +281,18 @@ def contact_sheet(path: str, split: str = "train", count: int = 8, height: int =
     Image.fromarray(np.concatenate(rows, 0)).save(path)
 
 
+def add_split_args(p: argparse.ArgumentParser, count: int) -> None:
+    """The ``--split --count --height --width`` options every data command takes."""
+    p.add_argument("--split", choices=SPLITS, default="test")
+    p.add_argument("--count", type=int, default=count)
+    p.add_argument("--height", type=int, default=128)
+    p.add_argument("--width", type=int, default=320)
+
+
 def main() -> None:
     """Command line: write a split to disk, or a contact sheet."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--split", choices=SPLITS, default="test")
-    p.add_argument("--count", type=int, default=20)
-    p.add_argument("--height", type=int, default=128)
-    p.add_argument("--width", type=int, default=320)
+    add_split_args(p, 20)
     p.add_argument("--out", default="data/synthetic/test")
     p.add_argument("--contact-sheet", help="write a contact-sheet PNG instead of a split")
     a = p.parse_args()
