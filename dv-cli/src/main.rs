@@ -1,6 +1,71 @@
-//! The `dv` command. **Not implemented yet** (issue 5): it only reports that.
+//! `dv`: stereo depth with DiffuVolume on edge devices — a thin shell over `dv-tract`.
 
-fn main() -> std::process::ExitCode {
-    eprintln!("dv: the command-line tool is not implemented yet (see issue 5); run `cargo run -p dv-core --example toy` for the sampler demo");
-    std::process::ExitCode::FAILURE
+mod bench;
+mod colormap;
+mod datasets;
+mod embedded;
+mod eval;
+mod infer;
+mod io;
+mod model;
+mod run;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// Stereo depth with DiffuVolume: a diffusion-model filter over the cost volume of a small
+/// stereo network, running on the CPU through tract. The reference model is built in.
+#[derive(Parser, Debug)]
+#[command(name = "dv", version, propagate_version = true, arg_required_else_help = true)]
+#[command(after_help = "Examples:
+  dv demo                                   run the built-in model on the built-in sample
+  dv infer left.png right.png -o disp.pfm --color disp_color.png
+  dv eval --format kitti2015 ~/data/kitti/training --json
+  dv bench --size 640x480
+  dv model info
+
+Exit status: 0 success, 1 error, 2 bad command line, 3 some frames of an evaluation failed.")]
+struct Cli {
+    /// Print the whole error chain.
+    #[arg(long, short, global = true)]
+    verbose: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Disparity for one rectified pair.
+    Infer(infer::InferArgs),
+    /// Run the built-in model on the built-in synthetic sample and score it.
+    Demo(infer::DemoArgs),
+    /// Score a dataset folder against its ground truth.
+    Eval(eval::EvalArgs),
+    /// Per-stage timings and peak memory on a synthetic pair.
+    Bench(bench::BenchArgs),
+    /// Inspect, validate or convert a model bundle.
+    #[command(subcommand)]
+    Model(model::ModelCommand),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Infer(a) => infer::infer(a),
+        Command::Demo(a) => infer::demo(a),
+        Command::Eval(a) => eval::eval(a),
+        Command::Bench(a) => bench::bench(a),
+        Command::Model(c) => model::model(c),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            if cli.verbose {
+                eprintln!("dv: error: {e:?}");
+            } else {
+                eprintln!("dv: error: {e:#}");
+            }
+            ExitCode::FAILURE
+        }
+    }
 }

@@ -93,6 +93,10 @@ pub struct Manifest {
     /// Training iterations of the shipped weights (informational).
     #[serde(default)]
     pub trained_iterations: u64,
+    /// Padded `[width, height]`s an NNEF bundle's graphs are fixed to (one graph file per size,
+    /// see [`crate::graph::sized_file`]); empty for ONNX bundles, which plan any size.
+    #[serde(default)]
+    pub sizes: Vec<[usize; 2]>,
     /// Input normalisation.
     pub normalisation: Normalisation,
     /// Volume recipe.
@@ -114,7 +118,7 @@ pub struct Bundle {
     preset: Preset,
 }
 
-fn hex(bytes: &[u8]) -> String {
+pub(crate) fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
@@ -221,20 +225,28 @@ impl Bundle {
             .parse()
             .map_err(|_| Error::Inconsistent(format!("unknown default_preset `{}`", manifest.default_preset)))?;
         let g = &manifest.graphs;
-        let named = [
-            &g.encoder.file,
-            &g.base_aggregator.file,
-            &g.aggregator.file,
-            &manifest.time_bias.file,
-        ];
-        for file in named {
-            let data = files
-                .get(file.as_str())
-                .ok_or_else(|| Error::MissingFile(file.clone()))?;
-            let expected = manifest
-                .sha256
-                .get(file.as_str())
-                .ok_or_else(|| Error::Manifest(format!("no sha256 for `{file}`")))?;
+        let mut named = vec![manifest.time_bias.file.clone()];
+        for spec in [&g.encoder, &g.base_aggregator, &g.aggregator] {
+            if manifest.sizes.is_empty() {
+                named.push(spec.file.clone());
+            }
+            for &[w, h] in &manifest.sizes {
+                named.push(crate::graph::sized_file(&spec.file, w, h));
+            }
+        }
+        for file in &named {
+            if !files.contains_key(file.as_str()) {
+                return Err(Error::MissingFile(file.clone()));
+            }
+            if !manifest.sha256.contains_key(file.as_str()) {
+                return Err(Error::Manifest(format!("no sha256 for `{file}`")));
+            }
+        }
+        // Every file with a checksum is checked, optional ones (int8 variants) included.
+        for (file, expected) in &manifest.sha256 {
+            let Some(data) = files.get(file.as_str()) else {
+                continue;
+            };
             let actual = hex(&Sha256::digest(data));
             if !actual.eq_ignore_ascii_case(expected) {
                 return Err(Error::Checksum {
@@ -362,6 +374,27 @@ impl Bundle {
             gwc_features: self.manifest.volume.gwc_features,
             cat_features: self.manifest.volume.cat_features,
         }
+    }
+
+    /// Every file by name (`model.toml` included).
+    pub fn files(&self) -> &BTreeMap<String, Vec<u8>> {
+        &self.files
+    }
+
+    /// The bundle as one gzip-compressed tar archive (flat; loads with [`Bundle::from_bytes`]).
+    pub fn to_archive(&self) -> Result<Vec<u8>> {
+        let io = |e: std::io::Error| Error::Archive(format!("cannot write archive: {e}"));
+        let gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+        let mut ar = tar::Builder::new(gz);
+        for (name, data) in &self.files {
+            let mut header = tar::Header::new_gnu();
+            header.set_size(data.len() as u64);
+            header.set_mode(0o644);
+            header.set_mtime(315_532_800); // fixed: the same bundle gives the same bytes
+            header.set_cksum();
+            ar.append_data(&mut header, name, data.as_slice()).map_err(io)?;
+        }
+        ar.into_inner().map_err(io)?.finish().map_err(io)
     }
 
     /// The bytes of a bundle file (checksummed).

@@ -18,12 +18,16 @@
 //! ```
 
 pub mod bundle;
-pub mod error;
 #[cfg(feature = "onnx")]
+pub mod convert;
+pub mod error;
+pub mod graph;
 pub mod pipeline;
 
 pub use bundle::{Bundle, Manifest, LEVELS};
+#[cfg(feature = "onnx")]
+pub use convert::to_nnef;
 pub use dv_core;
 pub use error::{Error, Result};
-#[cfg(feature = "onnx")]
+pub use graph::Precision;
 pub use pipeline::{Image, Options, Output, Pipeline, Timings};

@@ -2,16 +2,17 @@
 //! (its filtered passes run the aggregator graph) → crop. Tract plans are built once per
 //! padded input size and cached.
 
-use crate::bundle::{Bundle, GraphSpec, LEVELS};
-use crate::error::{graph_err, Error, Result};
+use crate::bundle::{Bundle, LEVELS};
+use crate::error::{Error, Result};
+use crate::graph::{self, int8_file, Graph, Plan, Precision};
 use dv_core::config::Config;
 use dv_core::volume::{build, Features, VolumeData, VolumeView};
 use dv_core::{Aggregator, Grid, NoiseSource, Pcg32, Sampler, TimeBias, Workspace};
 use half::f16;
 use std::collections::HashMap;
-use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tract_onnx::prelude::*;
+use tract_linalg::multithread::Executor;
+use tract_nnef::prelude::{tvec, TValue, TVec};
 
 /// A rectified RGB image, 8 bits per channel, interleaved, row-major.
 #[derive(Debug, Clone, Copy)]
@@ -38,13 +39,22 @@ pub struct Options {
     pub memory_limit_mb: usize,
     /// Keep every step's disparity in the output.
     pub keep_steps: bool,
+    /// Graph precision.
+    pub precision: Precision,
+    /// Threads for tract's matrix products (1: the calling thread only).
+    pub threads: usize,
 }
+
+/// Most threads accepted by [`Options::threads`].
+pub const MAX_THREADS: usize = 256;
 
 impl Default for Options {
     fn default() -> Self {
         Options {
             memory_limit_mb: 1024,
             keep_steps: false,
+            precision: Precision::F32,
+            threads: 1,
         }
     }
 }
@@ -97,8 +107,6 @@ pub struct Output {
     pub timings: Timings,
 }
 
-type Plan = Arc<TypedRunnableModel>;
-
 struct Plans {
     encoder: Plan,
     base: Plan,
@@ -109,76 +117,11 @@ struct Plans {
 pub struct Pipeline {
     bundle: Bundle,
     options: Options,
-    encoder: InferenceModel,
-    base: InferenceModel,
-    aggregator: InferenceModel,
+    encoder: Graph,
+    base: Graph,
+    aggregator: Graph,
+    executor: Option<Executor>,
     plans: HashMap<(usize, usize), Plans>,
-}
-
-fn parse(bundle: &Bundle, spec: &GraphSpec) -> Result<InferenceModel> {
-    let bytes = bundle.file(&spec.file)?;
-    let model = tract_onnx::onnx()
-        .with_ignore_output_shapes(true)
-        .model_for_read(&mut std::io::Cursor::new(bytes))
-        .map_err(|e| graph_err(&spec.file, e))?;
-    let inputs: Vec<String> = model
-        .input_outlets()
-        .map_err(|e| graph_err(&spec.file, e))?
-        .iter()
-        .map(|o| model.node(o.node).name.clone())
-        .collect();
-    if inputs != spec.inputs {
-        return Err(Error::Interface {
-            file: spec.file.clone(),
-            message: format!("inputs are {inputs:?}, model.toml says {:?}", spec.inputs),
-        });
-    }
-    let outputs: Vec<String> = model
-        .output_outlets()
-        .map_err(|e| graph_err(&spec.file, e))?
-        .iter()
-        .map(|o| {
-            model
-                .outlet_label(*o)
-                .map(str::to_string)
-                .unwrap_or_else(|| model.node(o.node).name.clone())
-        })
-        .collect();
-    if outputs != spec.outputs {
-        return Err(Error::Interface {
-            file: spec.file.clone(),
-            message: format!("outputs are {outputs:?}, model.toml says {:?}", spec.outputs),
-        });
-    }
-    Ok(model)
-}
-
-fn plan(model: &InferenceModel, file: &str, shapes: &[&[usize]]) -> Result<Plan> {
-    let mut m = model.clone();
-    for (i, s) in shapes.iter().enumerate() {
-        m.set_input_fact(i, f32::fact(*s).into())
-            .map_err(|e| graph_err(file, e))?;
-    }
-    m.into_optimized()
-        .and_then(|m| m.into_runnable())
-        .map_err(|e| graph_err(file, e))
-}
-
-fn tensor(shape: &[usize], data: Vec<f32>) -> Result<Tensor> {
-    tract_ndarray::ArrayD::from_shape_vec(shape, data)
-        .map(Tensor::from)
-        .map_err(|e| Error::Input(format!("tensor shape {shape:?}: {e}")))
-}
-
-fn to_vec(file: &str, v: &TValue, want: &[usize]) -> Result<Vec<f32>> {
-    if v.shape() != want {
-        return Err(Error::Interface {
-            file: file.into(),
-            message: format!("output shape {:?}, expected {want:?}", v.shape()),
-        });
-    }
-    let view = v.to_plain_array_view::<f32>().map_err(|e| graph_err(file, e))?;
-    Ok(view.iter().copied().collect())
 }
 
 /// The bundle's graphs as a `dv-core` aggregator for one size.
@@ -186,27 +129,25 @@ struct Graphs<'p> {
     plans: &'p Plans,
     base_file: &'p str,
     agg_file: &'p str,
+    executor: &'p Option<Executor>,
     shape: [usize; 5],
     base_time: Duration,
     passes: Vec<Duration>,
 }
 
 impl Graphs<'_> {
-    fn volume(&self, v: &VolumeView<'_>) -> Result<Tensor> {
-        let data = match v.data() {
-            VolumeData::F16(d) => {
-                let mut out = vec![0.0f32; d.len()];
-                half::slice::HalfFloatSliceExt::convert_to_f32_slice(d, &mut out);
-                out
-            }
-            VolumeData::F32(d) => d.to_vec(),
-        };
-        tensor(&self.shape, data)
+    fn volume(&self, plan: &Plan, v: &VolumeView<'_>) -> Result<TValue> {
+        Ok(match v.data() {
+            VolumeData::F16(d) => graph::input(plan, 0, &self.shape, d)?,
+            VolumeData::F32(d) => graph::input(plan, 0, &self.shape, d)?,
+        }
+        .into())
     }
 
     fn cost(&self, file: &str, out: TVec<TValue>, cost: &mut [f32]) -> Result<()> {
         let want = [1, 1, LEVELS, self.shape[3], self.shape[4]];
-        let v = to_vec(file, &out[0], &want)?;
+        let mut v = Vec::with_capacity(cost.len());
+        graph::output_into(file, &out[0], &want, &mut v)?;
         cost.copy_from_slice(&v);
         Ok(())
     }
@@ -217,12 +158,8 @@ impl Aggregator for Graphs<'_> {
 
     fn base(&mut self, v: &VolumeView<'_>, cost: &mut [f32]) -> Result<()> {
         let t0 = Instant::now();
-        let vol = self.volume(v)?;
-        let out = self
-            .plans
-            .base
-            .run(tvec![vol.into()])
-            .map_err(|e| graph_err(self.base_file, e))?;
+        let plan = &self.plans.base;
+        let out = graph::run(plan, self.base_file, self.executor, tvec![self.volume(plan, v)?])?;
         self.cost(self.base_file, out, cost)?;
         self.base_time = t0.elapsed();
         Ok(())
@@ -230,17 +167,24 @@ impl Aggregator for Graphs<'_> {
 
     fn filtered(&mut self, v: &VolumeView<'_>, w: &[f32], cost: &mut [f32]) -> Result<()> {
         let t0 = Instant::now();
-        let vol = self.volume(v)?;
-        let filt = tensor(&[1, 1, LEVELS, self.shape[3], self.shape[4]], w.to_vec())?;
-        let out = self
-            .plans
-            .aggregator
-            .run(tvec![vol.into(), filt.into()])
-            .map_err(|e| graph_err(self.agg_file, e))?;
+        let plan = &self.plans.aggregator;
+        let filt = graph::input(plan, 1, &[1, 1, LEVELS, self.shape[3], self.shape[4]], w)?;
+        let out = graph::run(
+            plan,
+            self.agg_file,
+            self.executor,
+            tvec![self.volume(plan, v)?, filt.into()],
+        )?;
         self.cost(self.agg_file, out, cost)?;
         self.passes.push(t0.elapsed());
         Ok(())
     }
+}
+
+/// The graphs' input shapes for `channels`: the images `[1,3,H,W]`, the volume
+/// `[1,C,L,H/4,W/4]` and the filter `[1,1,L,H/4,W/4]` as `(channels, levels, divisor)`.
+pub(crate) fn input_shapes(channels: usize) -> [(usize, usize, usize); 3] {
+    [(3, 0, 1), (channels, LEVELS, 4), (1, LEVELS, 4)]
 }
 
 /// Padded size of one side.
@@ -253,19 +197,37 @@ pub const MAX_SIDE: usize = 8192;
 
 impl Pipeline {
     /// Parses the bundle's graphs and checks their interfaces.
+    /// With [`Precision::Int8`] the bundle's `*.int8.*` graph variants are used.
     pub fn new(bundle: Bundle, options: Options) -> Result<Pipeline> {
+        if options.threads == 0 || options.threads > MAX_THREADS {
+            return Err(Error::Input(format!(
+                "threads = {}: use 1 to {MAX_THREADS}",
+                options.threads
+            )));
+        }
         let g = bundle.manifest().graphs.clone();
-        let encoder = parse(&bundle, &g.encoder)?;
-        let base = parse(&bundle, &g.base_aggregator)?;
-        let aggregator = parse(&bundle, &g.aggregator)?;
+        let file = |f: &str| match options.precision {
+            Precision::Int8 => int8_file(f),
+            _ => f.to_string(),
+        };
+        let encoder = Graph::parse(&bundle, &g.encoder, &file(&g.encoder.file))?;
+        let base = Graph::parse(&bundle, &g.base_aggregator, &file(&g.base_aggregator.file))?;
+        let aggregator = Graph::parse(&bundle, &g.aggregator, &file(&g.aggregator.file))?;
+        let executor = (options.threads > 1).then(|| Executor::multithread(options.threads));
         Ok(Pipeline {
             bundle,
             options,
             encoder,
             base,
             aggregator,
+            executor,
             plans: HashMap::new(),
         })
+    }
+
+    /// The options it runs with.
+    pub fn options(&self) -> &Options {
+        &self.options
     }
 
     /// The bundle.
@@ -340,15 +302,15 @@ impl Pipeline {
             return Ok(Duration::ZERO);
         }
         let t0 = Instant::now();
-        let g = &self.bundle.manifest().graphs;
-        let c = self.bundle.manifest().channels;
-        let img = [1, 3, ph, pw];
-        let vol = [1, c, LEVELS, ph / 4, pw / 4];
-        let filt = [1, 1, LEVELS, ph / 4, pw / 4];
+        let m = self.bundle.manifest();
+        let (multiple, p) = (m.pad_multiple, self.options.precision);
+        let enc = if p == Precision::F16 { Precision::F32 } else { p };
+        let [img, vol, filt] = input_shapes(m.channels);
+        let size = (ph, pw);
         let plans = Plans {
-            encoder: plan(&self.encoder, &g.encoder.file, &[&img, &img])?,
-            base: plan(&self.base, &g.base_aggregator.file, &[&vol])?,
-            aggregator: plan(&self.aggregator, &g.aggregator.file, &[&vol, &filt])?,
+            encoder: self.encoder.plan(&[img, img], size, multiple, enc)?,
+            base: self.base.plan(&[vol], size, multiple, p)?,
+            aggregator: self.aggregator.plan(&[vol, filt], size, multiple, p)?,
         };
         self.plans.insert((pw, ph), plans);
         Ok(t0.elapsed())
@@ -357,24 +319,25 @@ impl Pipeline {
     /// Runs the encoder on normalised padded planes; returns the four feature maps.
     pub fn encode(&mut self, left: &[f32], right: &[f32], pw: usize, ph: usize) -> Result<[Vec<f32>; 4]> {
         self.ensure_plans(pw, ph)?;
-        let plans = &self.plans[&(pw, ph)];
-        let file = &self.bundle.manifest().graphs.encoder.file;
+        let plan = &self.plans[&(pw, ph)].encoder;
+        let file = &self.encoder.file;
         let shape = [1, 3, ph, pw];
-        let out = plans
-            .encoder
-            .run(tvec![
-                tensor(&shape, left.to_vec())?.into(),
-                tensor(&shape, right.to_vec())?.into()
-            ])
-            .map_err(|e| graph_err(file, e))?;
+        if left.len() != 3 * pw * ph || right.len() != 3 * pw * ph {
+            return Err(Error::Input(format!("encoder inputs must be 3x{ph}x{pw} planes")));
+        }
+        let inputs = tvec![
+            graph::input(plan, 0, &shape, left)?.into(),
+            graph::input(plan, 1, &shape, right)?.into()
+        ];
+        let out = graph::run(plan, file, &self.executor, inputs)?;
         let v = &self.bundle.manifest().volume;
         let (h, w) = (ph / 4, pw / 4);
-        Ok([
-            to_vec(file, &out[0], &[1, v.gwc_features, h, w])?,
-            to_vec(file, &out[1], &[1, v.gwc_features, h, w])?,
-            to_vec(file, &out[2], &[1, v.cat_features, h, w])?,
-            to_vec(file, &out[3], &[1, v.cat_features, h, w])?,
-        ])
+        let mut maps: [Vec<f32>; 4] = Default::default();
+        for (i, map) in maps.iter_mut().enumerate() {
+            let f = if i < 2 { v.gwc_features } else { v.cat_features };
+            graph::output_into(file, &out[i], &[1, f, h, w], map)?;
+        }
+        Ok(maps)
     }
 
     /// Runs one aggregator graph on an f32 volume `[C][L][h][w]` of padded size `pw × ph`:
@@ -403,11 +366,11 @@ impl Pipeline {
     }
 
     fn graphs(&self, pw: usize, ph: usize, channels: usize, grid: Grid) -> Graphs<'_> {
-        let g = &self.bundle.manifest().graphs;
         Graphs {
             plans: &self.plans[&(pw, ph)],
-            base_file: &g.base_aggregator.file,
-            agg_file: &g.aggregator.file,
+            base_file: &self.base.file,
+            agg_file: &self.aggregator.file,
+            executor: &self.executor,
             shape: [1, channels, LEVELS, grid.h(), grid.w()],
             base_time: Duration::ZERO,
             passes: Vec::new(),
@@ -419,21 +382,10 @@ impl Pipeline {
         self.run_with_noise(left, right, config, &mut Pcg32::new(seed))
     }
 
-    /// One frame with any noise source (e.g. recorded draws).
-    pub fn run_with_noise<N: NoiseSource>(
-        &mut self,
-        left: &Image<'_>,
-        right: &Image<'_>,
-        config: &Config,
-        noise: &mut N,
-    ) -> Result<Output> {
-        let t_start = Instant::now();
+    /// Checks the pair, plans, pads, normalises, encodes and builds the f16 volume.
+    fn front(&mut self, left: &Image<'_>, right: &Image<'_>, timings: &mut Timings) -> Result<Front> {
         let (pw, ph) = self.check_inputs(left, right)?;
-        config.validate()?; // before any graph work
-        let mut timings = Timings {
-            plan: self.ensure_plans(pw, ph)?,
-            ..Timings::default()
-        };
+        timings.plan = self.ensure_plans(pw, ph)?;
         let t0 = Instant::now();
         let (l, r) = (self.prepare(left, pw, ph), self.prepare(right, pw, ph));
         timings.prepare = t0.elapsed();
@@ -453,31 +405,73 @@ impl Pipeline {
             h: grid.h(),
             w: grid.w(),
         };
-        let mut vol = vec![f16::ZERO; recipe.channels() * LEVELS * grid.cells()];
-        build(&recipe, &feats, LEVELS, &mut vol)?;
-        drop((gl, gr, cl, cr));
+        let mut volume = vec![f16::ZERO; recipe.channels() * LEVELS * grid.cells()];
+        build(&recipe, &feats, LEVELS, &mut volume)?;
         timings.volume = t0.elapsed();
-        let view = VolumeView::new(VolumeData::F16(&vol), recipe.channels(), LEVELS, grid.h(), grid.w())?;
+        Ok(Front {
+            pw,
+            ph,
+            grid,
+            channels: recipe.channels(),
+            volume,
+            crop: (left.width, left.height),
+        })
+    }
+
+    /// The base network alone: encoder, one base pass and the regression (no diffusion).
+    pub fn run_base(&mut self, left: &Image<'_>, right: &Image<'_>) -> Result<Output> {
+        let t_start = Instant::now();
+        let mut timings = Timings::default();
+        let f = self.front(left, right, &mut timings)?;
+        let view = f.view()?;
+        let t0 = Instant::now();
+        let mut graphs = self.graphs(f.pw, f.ph, f.channels, f.grid);
+        let mut cost = vec![0.0f32; LEVELS * f.grid.cells()];
+        graphs.base(&view, &mut cost)?;
+        timings.base = graphs.base_time;
+        let (mut d, mut u) = (vec![0.0f32; f.pw * f.ph], vec![0.0f32; f.pw * f.ph]);
+        dv_core::regress::regress::<LEVELS>(&cost, f.grid, &mut d, &mut u)?;
+        timings.sampler = t0.elapsed();
+        let disparity = f.crop(&d);
+        Ok(Output {
+            width: f.crop.0,
+            height: f.crop.1,
+            base: disparity.clone(),
+            disparity,
+            uncertainty: f.crop(&u),
+            steps: Vec::new(),
+            timings: Timings {
+                total: t_start.elapsed(),
+                ..timings
+            },
+        })
+    }
+
+    /// One frame with any noise source (e.g. recorded draws).
+    pub fn run_with_noise<N: NoiseSource>(
+        &mut self,
+        left: &Image<'_>,
+        right: &Image<'_>,
+        config: &Config,
+        noise: &mut N,
+    ) -> Result<Output> {
+        let t_start = Instant::now();
+        config.validate()?; // before any graph work
+        let mut timings = Timings::default();
+        let f = self.front(left, right, &mut timings)?;
+        let view = f.view()?;
 
         let t0 = Instant::now();
         let sampler = Sampler::<LEVELS>::new(config.clone(), TimeBias::new(self.bundle.time_bias())?)?;
-        let mut graphs = self.graphs(pw, ph, recipe.channels(), grid);
-        let mut slab = vec![0.0f32; Workspace::<LEVELS>::len(grid, config)];
-        let mut ws = Workspace::<LEVELS>::new(grid, config, &mut slab)?;
-        let (w0, h0) = (left.width, left.height);
-        let crop = |full: &[f32]| -> Vec<f32> {
-            let mut out = Vec::with_capacity(w0 * h0);
-            for y in 0..h0 {
-                out.extend_from_slice(&full[y * pw..y * pw + w0]);
-            }
-            out
-        };
+        let mut graphs = self.graphs(f.pw, f.ph, f.channels, f.grid);
+        let mut slab = vec![0.0f32; Workspace::<LEVELS>::len(f.grid, config)];
+        let mut ws = Workspace::<LEVELS>::new(f.grid, config, &mut slab)?;
         let keep = self.options.keep_steps;
         let mut steps = Vec::new();
         sampler
             .run_observed(&view, &mut graphs, noise, &mut ws, |r| {
                 if keep {
-                    steps.push(crop(r.disparity));
+                    steps.push(f.crop(r.disparity));
                 }
             })
             .map_err(|e| match e {
@@ -487,18 +481,49 @@ impl Pipeline {
         timings.sampler = t0.elapsed();
         timings.base = graphs.base_time;
         timings.passes = graphs.passes;
-        let out = Output {
-            width: w0,
-            height: h0,
-            disparity: crop(ws.disparity()),
-            uncertainty: crop(ws.uncertainty()),
-            base: crop(ws.base_disparity()),
+        Ok(Output {
+            width: f.crop.0,
+            height: f.crop.1,
+            disparity: f.crop(ws.disparity()),
+            uncertainty: f.crop(ws.uncertainty()),
+            base: f.crop(ws.base_disparity()),
             steps,
             timings: Timings {
                 total: t_start.elapsed(),
                 ..timings
             },
-        };
-        Ok(out)
+        })
+    }
+}
+
+/// A frame up to its cost volume.
+struct Front {
+    pw: usize,
+    ph: usize,
+    grid: Grid,
+    channels: usize,
+    volume: Vec<f16>,
+    crop: (usize, usize),
+}
+
+impl Front {
+    fn view(&self) -> Result<VolumeView<'_>> {
+        Ok(VolumeView::new(
+            VolumeData::F16(&self.volume),
+            self.channels,
+            LEVELS,
+            self.grid.h(),
+            self.grid.w(),
+        )?)
+    }
+
+    /// The top-left `width × height` of a padded map.
+    fn crop(&self, full: &[f32]) -> Vec<f32> {
+        let (w0, h0) = self.crop;
+        let mut out = Vec::with_capacity(w0 * h0);
+        for y in 0..h0 {
+            out.extend_from_slice(&full[y * self.pw..y * self.pw + w0]);
+        }
+        out
     }
 }

@@ -65,3 +65,29 @@ pub fn mean_abs(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len());
     a.iter().zip(b).map(|(x, y)| (x - y).abs() as f64).sum::<f64>() / a.len() as f64
 }
+
+/// Reads a one-channel little-endian PFM (the files `dv` writes): (width, height, top-row-first
+/// data). A reader of its own, so the tests do not trust the code they test.
+pub fn read_pfm(path: &std::path::Path) -> (usize, usize, Vec<f32>) {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut parts = bytes.splitn(4, |b| *b == b'\n');
+    let magic = parts.next().expect("magic");
+    assert_eq!(magic, b"Pf", "{}: not a one-channel PFM", path.display());
+    let dims = std::str::from_utf8(parts.next().expect("size")).expect("size");
+    let mut it = dims.split_whitespace().map(|v| v.parse::<usize>().expect("size"));
+    let (w, h) = (it.next().expect("width"), it.next().expect("height"));
+    let scale: f32 = std::str::from_utf8(parts.next().expect("scale"))
+        .expect("scale")
+        .trim()
+        .parse()
+        .expect("scale");
+    assert!(scale < 0.0, "expected little-endian");
+    let body = parts.next().expect("data");
+    assert_eq!(body.len(), w * h * 4, "{}: data size", path.display());
+    let mut data = vec![0.0f32; w * h];
+    for (i, c) in body.chunks_exact(4).enumerate() {
+        let (y, x) = (h - 1 - i / w, i % w); // rows bottom to top
+        data[y * w + x] = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+    }
+    (w, h, data)
+}

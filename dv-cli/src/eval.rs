@@ -1,0 +1,249 @@
+//! `dv eval`: per-image and mean EPE / bad-1 / bad-2 / bad-3 / D1 over a dataset folder.
+
+use crate::colormap;
+use crate::datasets::{self, Format, Frame};
+use crate::io::{self, Map, Outputs};
+use crate::run::{self, Method, ModelArgs};
+use anyhow::{bail, Context, Result};
+use dv_tract::dv_core::metrics::{evaluate, Mean, Metrics};
+use dv_tract::Pipeline;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use serde_json::json;
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// `dv eval`.
+#[derive(clap::Args, Debug)]
+#[command(after_help = "Examples:
+  dv eval --format synthetic data/synthetic/test
+  dv eval --format kitti2015 ~/kitti2015/training --compare --json > kitti.json
+  dv eval --format middlebury ~/MiddEval3/trainingQ --error-maps errors/ --memory-limit 4096
+
+Metrics (DESIGN §6) on pixels with 0 < gt < maxdisp: EPE = mean |d - gt|, bad-x = share with
+error > x px, D1 = share with error > 3 px and > 5 % of gt; per image, then averaged over
+images. A frame that fails to load is reported and skipped; the exit status is then 3.")]
+pub struct EvalArgs {
+    /// Dataset folder
+    pub dir: PathBuf,
+    /// Dataset layout
+    #[arg(long, value_enum)]
+    pub format: Format,
+    /// Print JSON on stdout instead of the table
+    #[arg(long)]
+    pub json: bool,
+    /// Write an error map PNG per frame and method into this folder (|d - gt| over 0..5 px)
+    #[arg(long, value_name = "DIR")]
+    pub error_maps: Option<PathBuf>,
+    /// Compare base, no-iteration and the preset (default: the model's) in one run
+    #[arg(long)]
+    pub compare: bool,
+    /// Evaluate at most this many frames (the first ones by name)
+    #[arg(long, value_name = "N")]
+    pub limit: Option<usize>,
+    #[command(flatten)]
+    pub model: ModelArgs,
+}
+
+struct Scored {
+    name: String,
+    metrics: Metrics,
+    ms: f64,
+}
+
+struct MethodResult {
+    method: String,
+    frames: Vec<Scored>,
+    failed: Vec<(String, String)>,
+}
+
+fn one(p: &mut Pipeline, f: &Frame, method: &Method, seed: u64, maxdisp: f32) -> Result<(Metrics, f64, Map, Map)> {
+    let left = io::read_rgb(&f.left)?;
+    let right = io::read_rgb(&f.right)?;
+    let gt = io::read_disparity(&f.gt)?;
+    if (gt.width, gt.height) != (left.width, left.height) {
+        bail!(
+            "ground truth is {}x{}, the images {}x{}",
+            gt.width,
+            gt.height,
+            left.width,
+            left.height
+        );
+    }
+    let o = run::frame(p, &left, &right, method, seed)?;
+    let m = evaluate(&o.disparity, &gt.data, maxdisp)?;
+    let d = Map {
+        width: o.width,
+        height: o.height,
+        data: o.disparity,
+    };
+    Ok((m, o.timings.total.as_secs_f64() * 1e3, d, gt))
+}
+
+fn error_map(d: &Map, gt: &Map) -> Vec<u8> {
+    let err: Vec<f32> = d
+        .data
+        .iter()
+        .zip(&gt.data)
+        .map(|(a, g)| {
+            if g.is_finite() && *g > 0.0 {
+                (a - g).abs()
+            } else {
+                f32::NAN
+            }
+        })
+        .collect();
+    colormap::render(&err, d.width, d.height, (0.0, 5.0), true)
+}
+
+fn line(name: &str, m: &Metrics, ms: f64) -> String {
+    format!(
+        "{name:<28} {:>8.3} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>9.0}",
+        m.epe,
+        m.bad1 * 100.0,
+        m.bad2 * 100.0,
+        m.bad3 * 100.0,
+        m.d1 * 100.0,
+        ms
+    )
+}
+
+const HEADER: &str = "frame                             EPE/px  bad-1%  bad-2%  bad-3%    D1%   time/ms";
+
+fn metrics_json(m: &Metrics) -> serde_json::Value {
+    json!({"epe": m.epe, "bad1": m.bad1, "bad2": m.bad2, "bad3": m.bad3, "d1": m.d1, "pixels": m.count})
+}
+
+pub fn eval(a: EvalArgs) -> Result<ExitCode> {
+    let mut frames = datasets::frames(a.format, &a.dir)?;
+    if let Some(n) = a.limit {
+        frames.truncate(n);
+    }
+    if let Some(d) = &a.error_maps {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+    }
+    let bundle = a.model.bundle()?;
+    let maxdisp = bundle.manifest().maxdisp as f32;
+    let main = a.model.method(&bundle)?;
+    let methods = if a.compare {
+        let mut m = vec![Method::Base, Method::preset("no-iteration")?];
+        if !matches!(main.name(), "base" | "no-iteration") {
+            m.push(main);
+        }
+        m
+    } else {
+        vec![main]
+    };
+    let model_name = bundle.manifest().name.clone();
+    let mut p = a.model.pipeline(bundle, false)?;
+    let bar = ProgressBar::new((frames.len() * methods.len()) as u64);
+    if std::io::stderr().is_terminal() {
+        bar.set_style(
+            ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed} < {eta}]")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+    } else {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    let say = |s: String| {
+        if bar.is_hidden() {
+            println!("{s}");
+        } else {
+            bar.println(s);
+        }
+    };
+    let mut results = Vec::new();
+    for method in &methods {
+        if !a.json {
+            say(format!(
+                "== {} on {} ({:?}, {} frames)",
+                method.name(),
+                a.dir.display(),
+                a.format,
+                frames.len()
+            ));
+            say(HEADER.to_string());
+        }
+        let mut r = MethodResult {
+            method: method.name().to_string(),
+            frames: Vec::new(),
+            failed: Vec::new(),
+        };
+        for f in &frames {
+            bar.set_message(format!("{} {}", method.name(), f.name));
+            match one(&mut p, f, method, a.model.seed, maxdisp) {
+                Ok((m, ms, d, gt)) => {
+                    if let Some(dir) = &a.error_maps {
+                        let path = dir.join(format!("{}_{}.png", f.name.replace(['/', '\\'], "_"), method.name()));
+                        let mut out = Outputs::new(&[&f.left, &f.right, &f.gt]);
+                        out.check(&path, &[&path])?;
+                        let rows = d.height + colormap::LEGEND_ROWS;
+                        out.stage(&path, &io::rgb_png_bytes(d.width, rows, error_map(&d, &gt))?)?;
+                        out.commit()?;
+                    }
+                    if !a.json {
+                        say(line(&f.name, &m, ms));
+                    }
+                    r.frames.push(Scored {
+                        name: f.name.clone(),
+                        metrics: m,
+                        ms,
+                    });
+                }
+                Err(e) => {
+                    let msg = format!("{e:#}");
+                    eprintln!("dv: {}: skipped: {msg}", f.name);
+                    r.failed.push((f.name.clone(), msg));
+                }
+            }
+            bar.inc(1);
+        }
+        if !a.json {
+            let mut mean = Mean::default();
+            r.frames.iter().for_each(|s| mean.add(&s.metrics));
+            let ms = r.frames.iter().map(|s| s.ms).sum::<f64>() / r.frames.len().max(1) as f64;
+            say(line(&format!("mean of {}", mean.images()), &mean.mean(), ms));
+        }
+        results.push(r);
+    }
+    bar.finish_and_clear();
+    if a.json {
+        let methods: Vec<_> = results
+            .iter()
+            .map(|r| {
+                let mut mean = Mean::default();
+                r.frames.iter().for_each(|s| mean.add(&s.metrics));
+                json!({
+                    "method": r.method,
+                    "mean": metrics_json(&mean.mean()),
+                    "frames": r.frames.iter().map(|s| {
+                        let mut v = metrics_json(&s.metrics);
+                        v["name"] = json!(s.name);
+                        v["time_ms"] = json!(s.ms);
+                        v
+                    }).collect::<Vec<_>>(),
+                    "failed": r.failed.iter().map(|(n, e)| json!({"name": n, "error": e})).collect::<Vec<_>>(),
+                })
+            })
+            .collect();
+        let doc = json!({
+            "dir": a.dir.display().to_string(),
+            "format": format!("{:?}", a.format).to_lowercase(),
+            "model": model_name,
+            "precision": a.model.precision.name(),
+            "seed": a.model.seed,
+            "methods": methods,
+        });
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+    }
+    let failed: usize = results.iter().map(|r| r.failed.len()).sum();
+    if results.iter().all(|r| r.frames.is_empty()) {
+        bail!("no frame could be evaluated ({failed} failed)");
+    }
+    Ok(if failed > 0 {
+        eprintln!("dv: {failed} frame run(s) failed");
+        ExitCode::from(3)
+    } else {
+        ExitCode::SUCCESS
+    })
+}

@@ -1,0 +1,236 @@
+//! `dv infer` and `dv demo`.
+
+use crate::colormap;
+use crate::embedded;
+use crate::io::{self, Map, Outputs, Rgb};
+use crate::run::{self, ModelArgs};
+use anyhow::{bail, Context, Result};
+use dv_tract::dv_core::metrics::evaluate;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+/// Colour-map options.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ColorArgs {
+    /// Fixed colour range `MIN:MAX` in pixels [default: 0 to the largest disparity]
+    #[arg(long, value_name = "MIN:MAX", value_parser = parse_range)]
+    pub color_range: Option<(f32, f32)>,
+    /// Leave the legend strip (colour bar with ticks at quarters of the range) off
+    #[arg(long)]
+    pub no_legend: bool,
+}
+
+fn parse_range(s: &str) -> Result<(f32, f32), String> {
+    let (a, b) = s.split_once(':').ok_or("expected MIN:MAX, e.g. 0:192")?;
+    let p = |v: &str| v.trim().parse::<f32>().map_err(|_| format!("`{v}` is not a number"));
+    let (lo, hi) = (p(a)?, p(b)?);
+    if !(lo.is_finite() && hi.is_finite() && hi > lo) {
+        return Err("need finite MIN < MAX".into());
+    }
+    Ok((lo, hi))
+}
+
+impl ColorArgs {
+    /// PNG bytes of the colour picture of `m` and the range used.
+    fn png(&self, m: &Map) -> Result<(Vec<u8>, (f32, f32))> {
+        let range = self.color_range.unwrap_or_else(|| colormap::auto_range(&m.data));
+        let legend = !self.no_legend;
+        let rgb = colormap::render(&m.data, m.width, m.height, range, legend);
+        let rows = m.height + if legend { colormap::LEGEND_ROWS } else { 0 };
+        Ok((io::rgb_png_bytes(m.width, rows, rgb)?, range))
+    }
+}
+
+/// `dv infer`.
+#[derive(clap::Args, Debug)]
+#[command(after_help = "Examples:
+  dv infer left.png right.png -o disp.pfm
+  dv infer left.png right.png -o disp.png --color disp_color.png --color-range 0:192
+  dv infer l.jpg r.jpg -o d.pfm --preset base --threads 2
+  dv infer l.png r.png -o d.pfm --uncertainty u.pfm --model my-bundle.tgz --seed 7
+
+The output format follows the extension: .pfm (float, little-endian) or .png (KITTI 16-bit,
+value = disparity x 256, 0 = unknown). Inputs: PNG, JPEG, PPM or PGM (grayscale is replicated).")]
+pub struct InferArgs {
+    /// Left image of a rectified pair
+    pub left: PathBuf,
+    /// Right image
+    pub right: PathBuf,
+    /// Disparity output (.pfm or .png)
+    #[arg(short, long, value_name = "FILE")]
+    pub output: PathBuf,
+    /// Also write a colour picture of the disparity (PNG)
+    #[arg(long, value_name = "FILE.png")]
+    pub color: Option<PathBuf>,
+    /// Also write the per-pixel uncertainty in pixels (.pfm or .png)
+    #[arg(long, value_name = "FILE")]
+    pub uncertainty: Option<PathBuf>,
+    #[command(flatten)]
+    pub colors: ColorArgs,
+    #[command(flatten)]
+    pub model: ModelArgs,
+}
+
+fn check_png(path: &Path) -> Result<()> {
+    if !path.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")) {
+        bail!("{}: the colour picture is a PNG (use a .png name)", path.display());
+    }
+    Ok(())
+}
+
+pub fn infer(a: InferArgs) -> Result<ExitCode> {
+    // Every output is checked before any work: a bad path fails in milliseconds.
+    let mut out = Outputs::new(&[&a.left, &a.right]);
+    let mut all: Vec<&Path> = vec![&a.output];
+    all.extend(a.color.as_deref());
+    all.extend(a.uncertainty.as_deref());
+    for p in &all {
+        out.check(p, &all)?;
+    }
+    io::check_disparity_path(&a.output)?;
+    if let Some(u) = &a.uncertainty {
+        io::check_disparity_path(u)?;
+    }
+    if let Some(c) = &a.color {
+        check_png(c)?;
+    }
+    let left = io::read_rgb(&a.left)?;
+    let right = io::read_rgb(&a.right)?;
+    if (left.width, left.height) != (right.width, right.height) {
+        bail!(
+            "{} is {}x{} but {} is {}x{}: a rectified pair has one size",
+            a.left.display(),
+            left.width,
+            left.height,
+            a.right.display(),
+            right.width,
+            right.height
+        );
+    }
+    let bundle = a.model.bundle()?;
+    let method = a.model.method(&bundle)?;
+    let mut p = a.model.pipeline(bundle, false)?;
+    let o = run::frame(&mut p, &left, &right, &method, a.model.seed)?;
+    let disp = Map {
+        width: o.width,
+        height: o.height,
+        data: o.disparity,
+    };
+    out.stage(&a.output, &io::disparity_bytes(&a.output, &disp)?)?;
+    if let Some(u) = &a.uncertainty {
+        let m = Map {
+            width: o.width,
+            height: o.height,
+            data: o.uncertainty,
+        };
+        out.stage(u, &io::disparity_bytes(u, &m)?)?;
+    }
+    if let Some(c) = &a.color {
+        let (png, (lo, hi)) = a.colors.png(&disp)?;
+        out.stage(c, &png)?;
+        eprintln!("colour range {lo:.1} to {hi:.1} px");
+    }
+    out.commit()?;
+    eprintln!(
+        "{}x{} with {} in {:.0} ms -> {}",
+        o.width,
+        o.height,
+        method.name(),
+        o.timings.total.as_secs_f64() * 1e3,
+        a.output.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `dv demo`.
+#[derive(clap::Args, Debug)]
+#[command(after_help = "Examples:
+  dv demo                      writes dv-demo/{left,right,disparity_color,ground_truth_color}.png
+  dv demo --out /tmp/d --preset base")]
+pub struct DemoArgs {
+    /// Folder for the sample's inputs and the colour disparity (created if missing)
+    #[arg(long, default_value = "dv-demo", value_name = "DIR")]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub model: ModelArgs,
+}
+
+pub fn demo(a: DemoArgs) -> Result<ExitCode> {
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    let names = [
+        "left.png",
+        "right.png",
+        "disparity.pfm",
+        "disparity_color.png",
+        "ground_truth_color.png",
+    ];
+    let paths: Vec<PathBuf> = names.iter().map(|n| a.out.join(n)).collect();
+    let mut out = Outputs::new(&[]);
+    let refs: Vec<&Path> = paths.iter().map(PathBuf::as_path).collect();
+    for p in &refs {
+        out.check(p, &refs)?;
+    }
+    let decode = |bytes: &[u8]| -> Result<Rgb> {
+        let img = image::load_from_memory(bytes).context("built-in sample")?.to_rgb8();
+        Ok(Rgb {
+            width: img.width() as usize,
+            height: img.height() as usize,
+            data: img.into_raw(),
+        })
+    };
+    let (left, right) = (decode(embedded::SAMPLE_LEFT)?, decode(embedded::SAMPLE_RIGHT)?);
+    let gt = io::parse_pfm(embedded::SAMPLE_DISPARITY).context("built-in sample")?;
+    let bundle = a.model.bundle()?;
+    let maxdisp = bundle.manifest().maxdisp as f32;
+    let method = a.model.method(&bundle)?;
+    let mut p = a.model.pipeline(bundle, false)?;
+    let o = run::frame(&mut p, &left, &right, &method, a.model.seed)?;
+    let disp = Map {
+        width: o.width,
+        height: o.height,
+        data: o.disparity,
+    };
+    let m = evaluate(&disp.data, &gt.data, maxdisp)?;
+    // One range for both pictures, so they compare by eye.
+    let colors = ColorArgs {
+        color_range: Some(colormap::auto_range(&gt.data)),
+        no_legend: false,
+    };
+    out.stage(&paths[0], embedded::SAMPLE_LEFT)?;
+    out.stage(&paths[1], embedded::SAMPLE_RIGHT)?;
+    out.stage(&paths[2], &io::pfm_bytes(&disp))?;
+    out.stage(&paths[3], &colors.png(&disp)?.0)?;
+    out.stage(&paths[4], &colors.png(&gt)?.0)?;
+    out.commit()?;
+    println!(
+        "sample: synthetic test scene, {}x{}; model {} ({}, {} iterations); method {}",
+        o.width,
+        o.height,
+        p.bundle().manifest().name,
+        a.model.precision,
+        p.bundle().manifest().trained_iterations,
+        method.name()
+    );
+    println!(
+        "EPE {:.2} px  bad-1 {:.1} %  bad-2 {:.1} %  bad-3 {:.1} %  D1 {:.1} %  ({} px scored)",
+        m.epe,
+        m.bad1 * 100.0,
+        m.bad2 * 100.0,
+        m.bad3 * 100.0,
+        m.d1 * 100.0,
+        m.count
+    );
+    println!(
+        "time {:.0} ms (first frame, planning included: {:.0} ms)",
+        o.timings.total.as_secs_f64() * 1e3,
+        o.timings.plan.as_secs_f64() * 1e3
+    );
+    println!(
+        "wrote {}",
+        refs.iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(ExitCode::SUCCESS)
+}

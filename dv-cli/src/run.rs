@@ -1,0 +1,164 @@
+//! What every running command shares: the model options, the method (base or a sampler
+//! configuration) and one frame.
+
+use crate::embedded;
+use crate::io::Rgb;
+use anyhow::{bail, Context, Result};
+use dv_tract::dv_core::config::{Config, Preset};
+use dv_tract::{Bundle, Image, Options, Output, Pipeline, Precision};
+use std::path::PathBuf;
+
+/// Model and sampler options.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ModelArgs {
+    /// Model bundle: a folder, a .tar/.tgz archive, or an NNEF bundle [default: built in]
+    #[arg(long, value_name = "PATH")]
+    pub model: Option<PathBuf>,
+    /// Sampler preset: acvnet-sceneflow, pcwnet-kitti12, igev-kitti15, paper, no-iteration, or
+    /// `base` (the base network alone) [default: the model's]
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// DDIM steps (the paper's step ablation on the acvnet-sceneflow schedule), 1 to 32
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=32))]
+    pub steps: Option<u32>,
+    /// Turn volume renewal off (ablation)
+    #[arg(long)]
+    pub no_renewal: bool,
+    /// Turn dense integration off: the last step alone (ablation)
+    #[arg(long)]
+    pub no_integration: bool,
+    /// Noise seed: the same seed and inputs give bit-identical outputs
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Graph precision: f32, f16 (native on ARM FP16 cores only) or int8
+    #[arg(long, default_value = "f32", value_parser = parse_precision)]
+    pub precision: Precision,
+    /// Threads for the graph runs
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=256))]
+    pub threads: u16,
+    /// Refuse frames that need more working memory than this (MB)
+    #[arg(long, default_value_t = 1024, value_name = "MB")]
+    pub memory_limit: usize,
+    /// Fail unless the model covers disparities up to this many pixels
+    #[arg(long, value_name = "PX")]
+    pub max_disp: Option<f32>,
+}
+
+/// Parses `f32`, `f16` or `int8`.
+pub fn parse_precision(s: &str) -> Result<Precision, String> {
+    s.parse().map_err(|e: dv_tract::Error| e.to_string())
+}
+
+/// Parses a frame size `WIDTHxHEIGHT`, each side 16 to 8192.
+pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s.split_once(['x', 'X']).ok_or("expected WIDTHxHEIGHT, e.g. 640x480")?;
+    let p = |v: &str| v.parse::<usize>().map_err(|_| format!("`{v}` is not a size"));
+    let (w, h) = (p(w)?, p(h)?);
+    if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
+        return Err("each side must be 16 to 8192 pixels".into());
+    }
+    Ok((w, h))
+}
+
+/// What produces a disparity.
+#[derive(Debug, Clone)]
+pub enum Method {
+    /// The base network alone.
+    Base,
+    /// The DiffuVolume sampler with this configuration, named for reports.
+    Sampler(String, Config),
+}
+
+impl Method {
+    /// Its name in reports.
+    pub fn name(&self) -> &str {
+        match self {
+            Method::Base => "base",
+            Method::Sampler(n, _) => n,
+        }
+    }
+
+    /// A preset name (or `base`).
+    pub fn preset(name: &str) -> Result<Method> {
+        if name == "base" {
+            return Ok(Method::Base);
+        }
+        let p: Preset = name.parse().map_err(|_| {
+            let all: Vec<&str> = Preset::ALL.iter().map(|p| p.name()).collect();
+            anyhow::anyhow!("unknown preset `{name}` (base, {})", all.join(", "))
+        })?;
+        Ok(Method::Sampler(p.name().into(), p.config()))
+    }
+}
+
+impl ModelArgs {
+    /// Loads the bundle (the built-in one by default) and checks `--max-disp`.
+    pub fn bundle(&self) -> Result<Bundle> {
+        let b = match &self.model {
+            Some(p) => Bundle::load(p).with_context(|| format!("model {}", p.display()))?,
+            None => embedded::bundle().context("built-in model")?,
+        };
+        if let Some(d) = self.max_disp {
+            let m = b.manifest().maxdisp as f32;
+            if !(d.is_finite() && d > 0.0) {
+                bail!("--max-disp must be a positive number of pixels");
+            }
+            if d > m {
+                bail!("--max-disp {d}: the model covers disparities up to {m} px only");
+            }
+        }
+        Ok(b)
+    }
+
+    /// The method these options name, with the bundle's default preset as fallback.
+    pub fn method(&self, bundle: &Bundle) -> Result<Method> {
+        let name = self
+            .preset
+            .clone()
+            .unwrap_or_else(|| bundle.default_preset().name().to_string());
+        let mut m = Method::preset(&name)?;
+        if let Some(s) = self.steps {
+            if !matches!(&m, Method::Sampler(n, _) if n == Preset::AcvnetSceneflow.name()) {
+                bail!("--steps applies to the acvnet-sceneflow schedule only (not `{name}`)");
+            }
+            m = Method::Sampler(format!("{s}-steps"), Config::ablation_steps(s as usize)?);
+        }
+        if self.no_renewal || self.no_integration {
+            let Method::Sampler(n, mut c) = m else {
+                bail!("--no-renewal / --no-integration need a sampler preset, not `base`");
+            };
+            let mut n = n;
+            if self.no_renewal {
+                c = c.without_renewal();
+                n += "-no-renewal";
+            }
+            if self.no_integration {
+                c = c.without_integration();
+                n += "-no-integration";
+            }
+            m = Method::Sampler(n, c);
+        }
+        Ok(m)
+    }
+
+    /// A pipeline for the bundle with these options.
+    pub fn pipeline(&self, bundle: Bundle, keep_steps: bool) -> Result<Pipeline> {
+        let options = Options {
+            memory_limit_mb: self.memory_limit,
+            keep_steps,
+            precision: self.precision,
+            threads: self.threads as usize,
+        };
+        Pipeline::new(bundle, options).context("cannot prepare the model")
+    }
+}
+
+/// One frame with `method`.
+pub fn frame(p: &mut Pipeline, left: &Rgb, right: &Rgb, method: &Method, seed: u64) -> Result<Output> {
+    let l = Image::new(left.width, left.height, &left.data);
+    let r = Image::new(right.width, right.height, &right.data);
+    Ok(match method {
+        Method::Base => p.run_base(&l, &r)?,
+        Method::Sampler(_, c) => p.run(&l, &r, c, seed)?,
+    })
+}

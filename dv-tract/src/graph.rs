@@ -1,0 +1,336 @@
+//! One bundle graph: parsed once (ONNX or NNEF), then planned per padded size and precision.
+//!
+//! Spatial axes are bound per frame size: ONNX graphs get concrete input facts when a size is
+//! first seen. NNEF graphs are stored per padded size (`model.toml` `sizes`): tract 0.23 types
+//! our graphs with symbolic sizes, but cannot serialise a transposed convolution whose output
+//! size is a symbolic floor division (`2·(3+4·R)/4`), so each NNEF graph is fixed to one size.
+
+use crate::bundle::{Bundle, GraphSpec};
+use crate::error::{graph_err, Error, Result};
+use std::collections::HashMap;
+use std::fmt;
+use std::str::FromStr;
+use std::sync::Arc;
+use tract_nnef::prelude::*;
+
+/// Arithmetic precision of the graph runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// The bundle's f32 graphs (the reference).
+    #[default]
+    F32,
+    /// The aggregator graphs converted to f16 by tract's `f32_to_f16`, the final 1-channel head
+    /// kept in f32 (it turns features into logits; in f16 it cost ~1.3 px, DESIGN §8). Native only
+    /// on ARM cores with FP16 arithmetic; emulated (very slowly) elsewhere.
+    F16,
+    /// The bundle's int8 (`QLinearConv`) graph variants (`*.int8.onnx`).
+    Int8,
+}
+
+impl Precision {
+    /// Every precision, in the order `f32, f16, int8`.
+    pub const ALL: [Precision; 3] = [Precision::F32, Precision::F16, Precision::Int8];
+
+    /// The command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F16 => "f16",
+            Precision::Int8 => "int8",
+        }
+    }
+}
+
+impl fmt::Display for Precision {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Precision {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Precision> {
+        Precision::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| Error::Input(format!("unknown precision `{s}` (f32, f16 or int8)")))
+    }
+}
+
+/// The file of a graph's int8 variant: `encoder.onnx` → `encoder.int8.onnx`.
+pub fn int8_file(file: &str) -> String {
+    for ext in [NNEF_EXT, ".onnx"] {
+        if let Some(stem) = file.strip_suffix(ext) {
+            return format!("{stem}.int8{ext}");
+        }
+    }
+    format!("{file}.int8")
+}
+
+/// File extension of NNEF graphs.
+pub const NNEF_EXT: &str = ".nnef.tgz";
+
+/// The file of an NNEF graph fixed to padded size `w × h`: `encoder.nnef.tgz` →
+/// `encoder.640x480.nnef.tgz`.
+pub fn sized_file(file: &str, w: usize, h: usize) -> String {
+    let stem = file.strip_suffix(NNEF_EXT).unwrap_or(file);
+    format!("{stem}.{w}x{h}{NNEF_EXT}")
+}
+
+/// A runnable plan.
+pub(crate) type Plan = Arc<TypedRunnableModel>;
+
+enum Source {
+    #[cfg(feature = "onnx")]
+    Onnx(tract_onnx::prelude::InferenceModel),
+    /// Typed graphs by padded `(width, height)`.
+    Nnef(HashMap<(usize, usize), TypedModel>),
+}
+
+/// A parsed graph with its interface checked against `model.toml`.
+pub(crate) struct Graph {
+    pub(crate) file: String,
+    source: Source,
+}
+
+/// How a graph's inputs scale with the padded size: `(channels, levels, divisor)` per input,
+/// where the spatial axes are `rows / divisor` and `cols / divisor`; `levels == 0` for 4-D.
+pub(crate) type InputShapes = [(usize, usize, usize)];
+
+#[cfg(feature = "onnx")]
+fn input_dims(shapes: &InputShapes, rows: TDim, cols: TDim, multiple: usize) -> Vec<Vec<TDim>> {
+    shapes
+        .iter()
+        .map(|&(c, l, div)| {
+            let k = (multiple / div) as i64;
+            let mut d = vec![1.to_dim(), c.to_dim()];
+            if l > 0 {
+                d.push(l.to_dim());
+            }
+            d.push(rows.clone() * k);
+            d.push(cols.clone() * k);
+            d
+        })
+        .collect()
+}
+
+fn names<F, O>(model: &Graph_<F, O>, outlets: &[OutletId], labels: bool) -> Vec<String>
+where
+    F: Fact + Clone + 'static,
+    O: fmt::Debug + fmt::Display + AsRef<dyn Op> + AsMut<dyn Op> + Clone + 'static,
+{
+    outlets
+        .iter()
+        .map(|o| {
+            labels
+                .then(|| model.outlet_label(*o).map(str::to_string))
+                .flatten()
+                .unwrap_or_else(|| model.node(o.node).name.clone())
+        })
+        .collect()
+}
+
+use tract_nnef::tract_core::model::Graph as Graph_;
+
+fn check_names(file: &str, what: &str, got: Vec<String>, want: &[String]) -> Result<()> {
+    if got != want {
+        return Err(Error::Interface {
+            file: file.into(),
+            message: format!("{what} are {got:?}, model.toml says {want:?}"),
+        });
+    }
+    Ok(())
+}
+
+impl Graph {
+    /// Parses `file` (the spec's file, or its int8 variant; for NNEF bundles, one file per
+    /// size in `sizes`) and checks its input/output names.
+    pub(crate) fn parse(bundle: &Bundle, spec: &GraphSpec, file: &str) -> Result<Graph> {
+        let sizes = &bundle.manifest().sizes;
+        let source = if file.ends_with(NNEF_EXT) {
+            if sizes.is_empty() {
+                return Err(Error::Manifest(format!(
+                    "`{file}` is NNEF but model.toml lists no `sizes`"
+                )));
+            }
+            let mut by_size = HashMap::new();
+            for &[w, h] in sizes {
+                let f = sized_file(file, w, h);
+                let err = |e| graph_err(&f, e);
+                let model = tract_nnef::nnef()
+                    .model_for_read(&mut std::io::Cursor::new(bundle.file(&f)?))
+                    .map_err(err)?;
+                check_names(
+                    &f,
+                    "inputs",
+                    names(&model, model.input_outlets().map_err(err)?, false),
+                    &spec.inputs,
+                )?;
+                check_names(
+                    &f,
+                    "outputs",
+                    names(&model, model.output_outlets().map_err(err)?, true),
+                    &spec.outputs,
+                )?;
+                by_size.insert((w, h), model);
+            }
+            Source::Nnef(by_size)
+        } else {
+            Self::parse_onnx(file, bundle.file(file)?, spec)?
+        };
+        Ok(Graph {
+            file: file.to_string(),
+            source,
+        })
+    }
+
+    #[cfg(feature = "onnx")]
+    fn parse_onnx(file: &str, bytes: &[u8], spec: &GraphSpec) -> Result<Source> {
+        use tract_onnx::prelude::Framework as _;
+        let err = |e| graph_err(file, e);
+        let model = tract_onnx::onnx()
+            .with_ignore_output_shapes(true)
+            .with_ignore_value_info(true)
+            .model_for_read(&mut std::io::Cursor::new(bytes))
+            .map_err(err)?;
+        check_names(
+            file,
+            "inputs",
+            names(&model, model.input_outlets().map_err(err)?, false),
+            &spec.inputs,
+        )?;
+        check_names(
+            file,
+            "outputs",
+            names(&model, model.output_outlets().map_err(err)?, true),
+            &spec.outputs,
+        )?;
+        Ok(Source::Onnx(model))
+    }
+
+    #[cfg(not(feature = "onnx"))]
+    fn parse_onnx(file: &str, _bytes: &[u8], _spec: &GraphSpec) -> Result<Source> {
+        Err(Error::Interface {
+            file: file.into(),
+            message: "this build reads NNEF bundles only (convert with `dv model convert`)".into(),
+        })
+    }
+
+    /// Plans the graph for a padded `rows × cols` frame.
+    pub(crate) fn plan(
+        &self,
+        shapes: &InputShapes,
+        (rows, cols): (usize, usize),
+        multiple: usize,
+        precision: Precision,
+    ) -> Result<Plan> {
+        let err = |e| graph_err(&self.file, e);
+        #[cfg(not(feature = "onnx"))]
+        let _ = (shapes, multiple); // only ONNX graphs are typed per size here
+        let typed = match &self.source {
+            #[cfg(feature = "onnx")]
+            Source::Onnx(_) => self.typed_onnx(shapes, (rows, cols), multiple)?,
+            Source::Nnef(by_size) => match by_size.get(&(cols, rows)) {
+                Some(m) => m.clone(),
+                None => {
+                    let mut have: Vec<String> = by_size.keys().map(|(w, h)| format!("{w}x{h}")).collect();
+                    have.sort();
+                    return Err(Error::Input(format!(
+                        "this NNEF bundle has graphs for padded sizes {} only, not {cols}x{rows} \
+                         (convert one with `dv model convert --size {cols}x{rows}`)",
+                        have.join(", ")
+                    )));
+                }
+            },
+        };
+        let typed = if precision == Precision::F16 {
+            let filter = tract_nnef::tract_core::transform::NodeFilter {
+                include: None,
+                exclude: Some(vec!["/head".into()]),
+            };
+            tract_nnef::tract_core::transform::build_float_translator(f32::datum_type(), f16::datum_type(), filter)
+                .transform_into(typed)
+                .map_err(err)?
+        } else {
+            typed
+        };
+        typed.into_optimized().and_then(|m| m.into_runnable()).map_err(err)
+    }
+
+    /// The ONNX graph typed for a padded `rows × cols` frame.
+    #[cfg(feature = "onnx")]
+    fn typed_onnx(&self, shapes: &InputShapes, (rows, cols): (usize, usize), multiple: usize) -> Result<TypedModel> {
+        use tract_onnx::prelude::InferenceModelExt as _;
+        let err = |e| graph_err(&self.file, e);
+        let Source::Onnx(m) = &self.source else {
+            return Err(Error::Input(format!("`{}` is already NNEF", self.file)));
+        };
+        let mut m = m.clone();
+        let dims = input_dims(shapes, (rows / multiple).to_dim(), (cols / multiple).to_dim(), multiple);
+        for (i, d) in dims.into_iter().enumerate() {
+            m.set_input_fact(i, f32::fact(d).into()).map_err(err)?;
+        }
+        m.into_typed().map_err(err)
+    }
+
+    /// The graph as NNEF (`.nnef.tgz`, deterministic bytes) for one padded `rows × cols` size.
+    #[cfg(feature = "onnx")]
+    pub(crate) fn to_nnef(&self, shapes: &InputShapes, size: (usize, usize), multiple: usize) -> Result<Vec<u8>> {
+        let err = |e| graph_err(&self.file, e);
+        let typed = self
+            .typed_onnx(shapes, size, multiple)?
+            .into_decluttered()
+            .map_err(err)?;
+        let gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+        let gz = tract_nnef::nnef()
+            .write_to_tar_with_config(&typed, gz, false, true)
+            .map_err(err)?;
+        gz.finish().map_err(|e| graph_err(&self.file, e))
+    }
+}
+
+/// Runs a plan on `executor`'s threads (`None`: the calling thread only).
+pub(crate) fn run(
+    plan: &Plan,
+    file: &str,
+    executor: &Option<tract_linalg::multithread::Executor>,
+    inputs: TVec<TValue>,
+) -> Result<TVec<TValue>> {
+    let go = || plan.run(inputs).map_err(|e| graph_err(file, e));
+    match executor {
+        Some(ex) => tract_linalg::multithread::multithread_tract_scope(ex.clone(), go),
+        None => go(),
+    }
+}
+
+/// Copies a graph output into `out` as f32 (casting f16 outputs), checking its shape.
+pub(crate) fn output_into(file: &str, v: &TValue, want: &[usize], out: &mut Vec<f32>) -> Result<()> {
+    if v.shape() != want {
+        return Err(Error::Interface {
+            file: file.into(),
+            message: format!("output shape {:?}, expected {want:?}", v.shape()),
+        });
+    }
+    let t = v.cast_to::<f32>().map_err(|e| graph_err(file, e))?;
+    let view = t.to_plain_array_view::<f32>().map_err(|e| graph_err(file, e))?;
+    out.clear();
+    out.extend(view.iter().copied());
+    Ok(())
+}
+
+/// A tensor of `shape` from `data`, cast to the datum type the plan's input `i` expects (f32 or
+/// f16): the stored f16 volume goes to an f16 plan without conversion.
+pub(crate) fn input<T: Datum + Copy>(plan: &Plan, i: usize, shape: &[usize], data: &[T]) -> Result<Tensor> {
+    let t = Tensor::from_shape(shape, data).map_err(|e| Error::Input(format!("tensor {shape:?}: {e}")))?;
+    let dt = plan
+        .model()
+        .input_fact(i)
+        .map(|f| f.datum_type)
+        .unwrap_or(T::datum_type());
+    if dt == T::datum_type() {
+        return Ok(t);
+    }
+    t.cast_to_dt(dt)
+        .map(|c| c.into_owned())
+        .map_err(|e| Error::Input(format!("tensor {shape:?} to {dt:?}: {e}")))
+}

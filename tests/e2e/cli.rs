@@ -1,0 +1,428 @@
+//! End-to-end tests of the built `dv` binary: the demo, inference in every format (outputs read
+//! back and checked against `dv-tract` run directly), evaluation, model tools, and bad input —
+//! each bad case must fail with one clear line, a non-zero exit, no panic and no output file.
+//! (Compiled as a test of `dv-cli`, so cargo builds the binary first.)
+
+use dv_tests::{bundle_dir, read_pfm, root};
+use dv_tract::dv_core::metrics::{evaluate, Mean};
+use dv_tract::dv_core::Preset;
+use dv_tract::{Bundle, Image, Options, Pipeline};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn dv(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dv"))
+        .args(args)
+        .output()
+        .expect("run dv")
+}
+
+fn ok(args: &[&str]) -> Output {
+    let o = dv(args);
+    assert!(
+        o.status.success(),
+        "dv {args:?} failed ({:?}):\n{}",
+        o.status.code(),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+fn synthetic() -> PathBuf {
+    root().join("tests/data/synthetic")
+}
+
+fn frame(i: usize) -> (PathBuf, PathBuf, PathBuf) {
+    let d = synthetic().join(format!("{i:04}"));
+    (d.join("left.png"), d.join("right.png"), d.join("disp.pfm"))
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+fn rgb(p: &Path) -> (usize, usize, Vec<u8>) {
+    let im = image::open(p).expect("image").to_rgb8();
+    (im.width() as usize, im.height() as usize, im.into_raw())
+}
+
+/// `dv-tract` run directly on a pair (the reference the binary must equal).
+fn direct(left: &Path, right: &Path, preset: Option<Preset>, seed: u64) -> Vec<f32> {
+    let bundle = Bundle::load(bundle_dir()).expect("bundle");
+    let mut p = Pipeline::new(bundle, Options::default()).expect("pipeline");
+    let ((w, h, l), (_, _, r)) = (rgb(left), rgb(right));
+    let (li, ri) = (Image::new(w, h, &l), Image::new(w, h, &r));
+    match preset {
+        None => p.run_base(&li, &ri).expect("base").disparity,
+        Some(pr) => p.run(&li, &ri, &pr.config(), seed).expect("run").disparity,
+    }
+}
+
+#[test]
+fn demo_writes_pictures_and_scores_the_sample() {
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("demo");
+    let o = ok(&["demo", "--out", s(&out)]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    for f in [
+        "left.png",
+        "right.png",
+        "disparity.pfm",
+        "disparity_color.png",
+        "ground_truth_color.png",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing; stdout:\n{text}");
+    }
+    // The printed EPE is the EPE of the written disparity against the sample's ground truth.
+    let (w, h, d) = read_pfm(&out.join("disparity.pfm"));
+    let (gw, gh, gt) = read_pfm(&root().join("dv-cli/assets/sample/disp.pfm"));
+    assert_eq!((w, h), (gw, gh));
+    let m = evaluate(&d, &gt, 192.0).unwrap();
+    let printed: f64 = text
+        .split("EPE ")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no EPE in:\n{text}"));
+    assert!(
+        (printed - m.epe).abs() < 0.006,
+        "printed {printed}, file gives {}",
+        m.epe
+    );
+    let color = image::open(out.join("disparity_color.png")).unwrap();
+    assert_eq!((color.width() as usize, color.height() as usize), (w, h + 20));
+}
+
+#[test]
+fn infer_pfm_equals_dv_tract_bit_for_bit_and_png_is_kitti() {
+    let t = tempfile::tempdir().unwrap();
+    let (l, r, _) = frame(0);
+    let pfm = t.path().join("d.pfm");
+    let png = t.path().join("d.png");
+    let color = t.path().join("c.png");
+    let unc = t.path().join("u.pfm");
+    ok(&[
+        "infer",
+        s(&l),
+        s(&r),
+        "-o",
+        s(&pfm),
+        "--color",
+        s(&color),
+        "--uncertainty",
+        s(&unc),
+    ]);
+    ok(&["infer", s(&l), s(&r), "-o", s(&png)]);
+    let (w, h, d) = read_pfm(&pfm);
+    let want = direct(&l, &r, Some(Preset::AcvnetSceneflow), 0);
+    assert_eq!((w, h), (160, 64));
+    assert_eq!(
+        d, want,
+        "the binary must reproduce dv-tract exactly (same seed, same target)"
+    );
+    let k = image::open(&png).unwrap().into_luma16();
+    let max_err = k
+        .pixels()
+        .zip(&d)
+        .map(|(p, v)| (p.0[0] as f32 / 256.0 - v).abs())
+        .fold(0.0f32, f32::max);
+    assert!(max_err <= 0.5 / 256.0 + 1e-6, "KITTI PNG off by {max_err}");
+    let (_, _, u) = read_pfm(&unc);
+    assert!(u.iter().all(|v| v.is_finite() && *v >= 0.0));
+    assert!(u.iter().any(|v| *v > 0.0));
+    let c = image::open(&color).unwrap();
+    assert_eq!((c.width(), c.height()), (160, 64 + 20));
+}
+
+#[test]
+fn base_preset_and_seeds() {
+    let t = tempfile::tempdir().unwrap();
+    let (l, r, _) = frame(1);
+    let base = t.path().join("base.pfm");
+    ok(&["infer", s(&l), s(&r), "-o", s(&base), "--preset", "base"]);
+    assert_eq!(read_pfm(&base).2, direct(&l, &r, None, 0));
+    // Same seed: identical bytes; another seed: a different result (the paper preset starts
+    // from noise).
+    let a = t.path().join("a.pfm");
+    let b = t.path().join("b.pfm");
+    let c = t.path().join("c.pfm");
+    ok(&["infer", s(&l), s(&r), "-o", s(&a), "--preset", "paper", "--seed", "5"]);
+    ok(&["infer", s(&l), s(&r), "-o", s(&b), "--preset", "paper", "--seed", "5"]);
+    ok(&["infer", s(&l), s(&r), "-o", s(&c), "--preset", "paper", "--seed", "6"]);
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    assert_ne!(std::fs::read(&a).unwrap(), std::fs::read(&c).unwrap());
+}
+
+#[test]
+fn jpeg_ppm_and_grayscale_inputs() {
+    let t = tempfile::tempdir().unwrap();
+    let (l, r, _) = frame(2);
+    let (li, ri) = (image::open(&l).unwrap(), image::open(&r).unwrap());
+    for ext in ["jpg", "ppm", "pgm"] {
+        let (lp, rp) = (t.path().join(format!("l.{ext}")), t.path().join(format!("r.{ext}")));
+        if ext == "pgm" {
+            li.to_luma8().save(&lp).unwrap();
+            ri.to_luma8().save(&rp).unwrap();
+        } else {
+            li.to_rgb8().save(&lp).unwrap();
+            ri.to_rgb8().save(&rp).unwrap();
+        }
+        let out = t.path().join(format!("{ext}.pfm"));
+        ok(&["infer", s(&lp), s(&rp), "-o", s(&out), "--preset", "base"]);
+        let (w, h, d) = read_pfm(&out);
+        assert_eq!((w, h), (160, 64));
+        assert!(d.iter().all(|v| v.is_finite()));
+        if ext == "ppm" {
+            // PPM is lossless: the same pixels as the PNG, so the same disparity.
+            assert_eq!(d, direct(&l, &r, None, 0));
+        }
+    }
+}
+
+#[test]
+fn eval_json_equals_dv_tract_and_compare_runs_three_methods() {
+    let o = ok(&[
+        "eval",
+        "--format",
+        "synthetic",
+        s(&synthetic()),
+        "--json",
+        "--preset",
+        "base",
+    ]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let frames = v["methods"][0]["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 3);
+    let mut mean = Mean::default();
+    for (i, f) in frames.iter().enumerate() {
+        let (l, r, g) = frame(i);
+        let (_, _, gt) = read_pfm(&g);
+        let m = evaluate(&direct(&l, &r, None, 0), &gt, 192.0).unwrap();
+        mean.add(&m);
+        assert_eq!(f["name"], format!("{i:04}"));
+        assert_eq!(f["epe"].as_f64().unwrap(), m.epe);
+        assert_eq!(f["bad3"].as_f64().unwrap(), m.bad3);
+        assert_eq!(f["d1"].as_f64().unwrap(), m.d1);
+    }
+    let got = v["methods"][0]["mean"]["epe"].as_f64().unwrap();
+    assert!((got - mean.mean().epe).abs() < 1e-12);
+
+    let t = tempfile::tempdir().unwrap();
+    let maps = t.path().join("maps");
+    let o = ok(&[
+        "eval",
+        "--format",
+        "synthetic",
+        s(&synthetic()),
+        "--compare",
+        "--limit",
+        "1",
+        "--error-maps",
+        s(&maps),
+    ]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    for m in ["== base", "== no-iteration", "== acvnet-sceneflow", "mean of 1"] {
+        assert!(text.contains(m), "{m} missing:\n{text}");
+    }
+    assert!(maps.join("0000_base.png").is_file());
+    assert!(maps.join("0000_acvnet-sceneflow.png").is_file());
+}
+
+#[test]
+fn eval_skips_a_broken_frame_and_exits_3() {
+    let t = tempfile::tempdir().unwrap();
+    for i in 0..2 {
+        let d = t.path().join(format!("{i:04}"));
+        std::fs::create_dir(&d).unwrap();
+        let (l, r, g) = frame(i);
+        std::fs::copy(l, d.join("left.png")).unwrap();
+        std::fs::copy(r, d.join("right.png")).unwrap();
+        let mut gt = std::fs::read(g).unwrap();
+        if i == 1 {
+            gt.truncate(gt.len() / 2); // truncated PFM
+        }
+        std::fs::write(d.join("disp.pfm"), gt).unwrap();
+    }
+    let o = dv(&[
+        "eval",
+        "--format",
+        "synthetic",
+        s(t.path()),
+        "--preset",
+        "base",
+        "--json",
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    assert_eq!(v["methods"][0]["frames"].as_array().unwrap().len(), 1);
+    let failed = &v["methods"][0]["failed"][0];
+    assert_eq!(failed["name"], "0001");
+    assert!(failed["error"].as_str().unwrap().contains("truncated"), "{failed}");
+}
+
+#[test]
+fn model_info_check_convert_and_nnef_inference() {
+    let o = ok(&["model", "info"]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("gwcnet-lite-dv"));
+    let o = ok(&["model", "check", s(&bundle_dir())]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("ok  f32") && text.contains("ok  int8"), "{text}");
+
+    let t = tempfile::tempdir().unwrap();
+    let nnef = t.path().join("nnef");
+    ok(&["model", "convert", s(&bundle_dir()), s(&nnef), "--size", "160x64"]);
+    assert!(nnef.join("aggregator.160x64.nnef.tgz").is_file());
+    let tgz = t.path().join("nnef.tgz");
+    ok(&["model", "convert", s(&bundle_dir()), s(&tgz), "--size", "160x64,64x64"]);
+    // The NNEF graphs give the ONNX result bit for bit (tract plans the same ops either way).
+    let (l, r, _) = frame(0);
+    let want = direct(&l, &r, Some(Preset::AcvnetSceneflow), 0);
+    for m in [&nnef, &tgz] {
+        let out = t.path().join("n.pfm");
+        ok(&["infer", s(&l), s(&r), "-o", s(&out), "--model", s(m)]);
+        assert_eq!(read_pfm(&out).2, want, "NNEF bundle {}", m.display());
+        std::fs::remove_file(&out).unwrap();
+    }
+    // A size the NNEF bundle was not converted for is a clear error.
+    let small = t.path().join("small.png");
+    image::open(&l).unwrap().crop_imm(0, 0, 96, 64).save(&small).unwrap();
+    let o = dv(&[
+        "infer",
+        s(&small),
+        s(&small),
+        "-o",
+        s(&t.path().join("x.pfm")),
+        "--model",
+        s(&nnef),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("padded sizes 160x64 only"));
+    // An NNEF bundle is not converted again.
+    assert!(!dv(&["model", "convert", s(&nnef), s(&t.path().join("again"))])
+        .status
+        .success());
+    // Converting onto an existing folder is refused.
+    let o = dv(&["model", "convert", s(&bundle_dir()), s(&nnef)]);
+    assert!(!o.status.success());
+}
+
+#[test]
+fn bench_reports_every_stage() {
+    let o = ok(&[
+        "bench",
+        "--size",
+        "64x32",
+        "--runs",
+        "1",
+        "--precisions",
+        "f32,int8",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let rows = v["results"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for r in rows {
+        for k in ["encoder_ms", "volume_ms", "base_ms", "pass_ms", "frame_ms"] {
+            assert!(r[k].as_f64().unwrap() > 0.0, "{k} in {r}");
+        }
+        assert_eq!(r["passes"], 5);
+        assert!(r["peak_rss_mb"].as_f64().unwrap() > 1.0);
+    }
+}
+
+/// Runs a bad command line: it must fail with a clear one-line message, no panic, and leave
+/// `out` unwritten.
+fn bad(args: &[&str], out: &Path, expect: &str) {
+    let o = dv(args);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "dv {args:?} succeeded");
+    assert!(!err.contains("panicked"), "dv {args:?} panicked:\n{err}");
+    assert!(
+        err.to_lowercase().contains(&expect.to_lowercase()),
+        "dv {args:?}: expected `{expect}` in:\n{err}"
+    );
+    let first = err.lines().next().unwrap_or("");
+    assert!(
+        first.starts_with("dv: error:") || first.starts_with("error:"),
+        "dv {args:?}:\n{err}"
+    );
+    assert!(!out.exists(), "dv {args:?} left {}", out.display());
+}
+
+#[test]
+fn bad_input_fails_cleanly() {
+    let t = tempfile::tempdir().unwrap();
+    let p = |n: &str| t.path().join(n);
+    let (l, r, g) = frame(0);
+    let out = p("out.pfm");
+    let o = s(&out);
+    std::fs::write(p("garbage.png"), b"\x89PNG\r\n\x1a\nthis is not a png").unwrap();
+    let png = std::fs::read(&l).unwrap();
+    std::fs::write(p("truncated.png"), &png[..png.len() / 3]).unwrap();
+    image::open(&l)
+        .unwrap()
+        .resize_exact(80, 64, image::imageops::FilterType::Nearest)
+        .save(p("small.png"))
+        .unwrap();
+    image::RgbImage::new(8, 8).save(p("tiny.png")).unwrap();
+    std::fs::create_dir(p("badmodel")).unwrap();
+    std::fs::write(p("badmodel/model.toml"), "format = 1\nname = ").unwrap();
+    // A copy of the bundle with one graph byte flipped: the checksum must catch it.
+    std::fs::create_dir(p("tampered")).unwrap();
+    for e in std::fs::read_dir(bundle_dir()).unwrap() {
+        let e = e.unwrap();
+        let mut b = std::fs::read(e.path()).unwrap();
+        if e.file_name() == "aggregator.onnx" {
+            let n = b.len() / 2;
+            b[n] ^= 0x55;
+        }
+        std::fs::write(p("tampered").join(e.file_name()), b).unwrap();
+    }
+    let (ls, rs) = (s(&l), s(&r));
+    let owned = |n: &str| s(&p(n)).to_string();
+    let (garbage, truncated, small, tiny) = (
+        owned("garbage.png"),
+        owned("truncated.png"),
+        owned("small.png"),
+        owned("tiny.png"),
+    );
+    let (badmodel, tampered, cjpg, txt) = (owned("badmodel"), owned("tampered"), owned("c.jpg"), owned("out.txt"));
+    let (dir, gts, syn) = (s(t.path()), s(&g), synthetic());
+    let syn = s(&syn);
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["infer", "/no/such/left.png", rs, "-o", o], "cannot open"),
+        (vec!["infer", &garbage, rs, "-o", o], "cannot decode"),
+        (vec!["infer", &truncated, rs, "-o", o], "cannot decode"),
+        (vec!["infer", ls, &small, "-o", o], "one size"),
+        (vec!["infer", &tiny, &tiny, "-o", o], "outside 16"),
+        (vec!["infer", ls, rs, "-o", "/no/such/dir/out.pfm"], "does not exist"),
+        (vec!["infer", ls, rs, "-o", ls], "refusing to overwrite an input"),
+        (vec!["infer", ls, rs, "-o", &txt], "unknown output format"),
+        (vec!["infer", ls, rs, "-o", dir], "is a directory"),
+        (vec!["infer", ls, rs, "-o", o, "--color", &cjpg], "PNG"),
+        (vec!["infer", ls, rs, "-o", o, "--bogus"], "unexpected argument"),
+        (vec!["infer", ls, rs, "-o", o, "--preset", "fastest"], "unknown preset"),
+        (vec!["infer", ls, rs, "-o", o, "--precision", "f8"], "unknown precision"),
+        (vec!["infer", ls, rs, "-o", o, "--threads", "0"], "threads"),
+        (
+            vec!["infer", ls, rs, "-o", o, "--steps", "3", "--preset", "paper"],
+            "--steps applies",
+        ),
+        (vec!["infer", ls, rs, "-o", o, "--max-disp", "500"], "up to 192"),
+        (vec!["infer", ls, rs, "-o", o, "--memory-limit", "1"], "over the limit"),
+        (vec!["infer", ls, rs, "-o", o, "--model", &badmodel], "model.toml"),
+        (
+            vec!["infer", ls, rs, "-o", o, "--model", &tampered],
+            "checksum mismatch",
+        ),
+        (vec!["infer", ls, rs, "-o", o, "--model", gts], "archive"),
+        (vec!["eval", "--format", "kitti2015", syn], "image_2"),
+        (vec!["eval", "--format", "synthetic", "/no/such/dir"], "not a folder"),
+        (vec!["bench", "--size", "5x5"], "16 to 8192"),
+        (vec!["model", "check", "/no/such/bundle"], "cannot read"),
+    ];
+    assert!(cases.len() >= 15);
+    for (args, expect) in &cases {
+        bad(args, &out, expect);
+    }
+}
