@@ -426,3 +426,25 @@ fn bad_input_fails_cleanly() {
         bad(args, &out, expect);
     }
 }
+
+#[test]
+fn committed_nnef_bundle_is_the_conversion_of_the_onnx_bundle() {
+    // The drone build embeds models/bundle-nnef: it must be exactly what `dv model convert`
+    // makes of models/bundle today (conversion is deterministic), or the two builds differ.
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("nnef");
+    ok(&["model", "convert", s(&bundle_dir()), s(&out)]);
+    let committed = root().join("models/bundle-nnef");
+    let names = |d: &Path| {
+        let mut v: Vec<_> = std::fs::read_dir(d).unwrap().map(|e| e.unwrap().file_name()).collect();
+        v.sort();
+        v
+    };
+    assert_eq!(names(&out), names(&committed));
+    for n in names(&out) {
+        assert!(
+            std::fs::read(out.join(&n)).unwrap() == std::fs::read(committed.join(&n)).unwrap(),
+            "{n:?} differs: run `dv model convert models/bundle models/bundle-nnef` again"
+        );
+    }
+}
