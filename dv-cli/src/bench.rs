@@ -89,9 +89,7 @@ fn ms(d: Duration) -> f64 {
 fn child(a: &BenchArgs) -> Result<ExitCode> {
     let (w, h) = a.size;
     let (left, right) = pair(w, h);
-    let bundle = a.model.bundle()?;
-    let method = a.model.method(&bundle)?;
-    let mut p = a.model.pipeline(bundle, false)?;
+    let (mut p, method) = a.model.prepare(false)?;
     let first = run::frame(&mut p, &left, &right, &method, a.model.seed)?;
     let mut runs: Vec<Timings> = Vec::new();
     for _ in 0..a.runs {

@@ -72,11 +72,7 @@ fn one(p: &mut Pipeline, f: &Frame, method: &Method, seed: u64, maxdisp: f32) ->
     }
     let o = run::frame(p, &left, &right, method, seed)?;
     let m = evaluate(&o.disparity, &gt.data, maxdisp)?;
-    let d = Map {
-        width: o.width,
-        height: o.height,
-        data: o.disparity,
-    };
+    let d = Map::new(o.width, o.height, o.disparity);
     Ok((m, o.timings.total.as_secs_f64() * 1e3, d, gt))
 }
 
@@ -108,7 +104,13 @@ fn line(name: &str, m: &Metrics, ms: f64) -> String {
     )
 }
 
-const HEADER: &str = "frame                             EPE/px  bad-1%  bad-2%  bad-3%    D1%   time/ms";
+fn header() -> String {
+    let h = ["EPE/px", "bad-1%", "bad-2%", "bad-3%", "D1%", "time/ms"];
+    format!(
+        "{:<28} {:>8} {:>7} {:>7} {:>7} {:>7} {:>9}",
+        "frame", h[0], h[1], h[2], h[3], h[4], h[5]
+    )
+}
 
 fn metrics_json(m: &Metrics) -> serde_json::Value {
     json!({"epe": m.epe, "bad1": m.bad1, "bad2": m.bad2, "bad3": m.bad3, "d1": m.d1, "pixels": m.count})
@@ -162,7 +164,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
                 a.format,
                 frames.len()
             ));
-            say(HEADER.to_string());
+            say(header());
         }
         let mut r = MethodResult {
             method: method.name().to_string(),

@@ -107,22 +107,12 @@ pub fn infer(a: InferArgs) -> Result<ExitCode> {
             right.height
         );
     }
-    let bundle = a.model.bundle()?;
-    let method = a.model.method(&bundle)?;
-    let mut p = a.model.pipeline(bundle, false)?;
+    let (mut p, method) = a.model.prepare(false)?;
     let o = run::frame(&mut p, &left, &right, &method, a.model.seed)?;
-    let disp = Map {
-        width: o.width,
-        height: o.height,
-        data: o.disparity,
-    };
+    let disp = Map::new(o.width, o.height, o.disparity);
     out.stage(&a.output, &io::disparity_bytes(&a.output, &disp)?)?;
     if let Some(u) = &a.uncertainty {
-        let m = Map {
-            width: o.width,
-            height: o.height,
-            data: o.uncertainty,
-        };
+        let m = Map::new(o.width, o.height, o.uncertainty);
         out.stage(u, &io::disparity_bytes(u, &m)?)?;
     }
     if let Some(c) = &a.color {
@@ -180,16 +170,10 @@ pub fn demo(a: DemoArgs) -> Result<ExitCode> {
     };
     let (left, right) = (decode(embedded::SAMPLE_LEFT)?, decode(embedded::SAMPLE_RIGHT)?);
     let gt = io::parse_pfm(embedded::SAMPLE_DISPARITY).context("built-in sample")?;
-    let bundle = a.model.bundle()?;
-    let maxdisp = bundle.manifest().maxdisp as f32;
-    let method = a.model.method(&bundle)?;
-    let mut p = a.model.pipeline(bundle, false)?;
+    let (mut p, method) = a.model.prepare(false)?;
+    let maxdisp = p.bundle().manifest().maxdisp as f32;
     let o = run::frame(&mut p, &left, &right, &method, a.model.seed)?;
-    let disp = Map {
-        width: o.width,
-        height: o.height,
-        data: o.disparity,
-    };
+    let disp = Map::new(o.width, o.height, o.disparity);
     let m = evaluate(&disp.data, &gt.data, maxdisp)?;
     // One range for both pictures, so they compare by eye.
     let colors = ColorArgs {

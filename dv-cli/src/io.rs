@@ -30,6 +30,13 @@ pub struct Map {
     pub data: Vec<f32>,
 }
 
+impl Map {
+    /// A `width × height` map.
+    pub fn new(width: usize, height: usize, data: Vec<f32>) -> Map {
+        Map { width, height, data }
+    }
+}
+
 fn limits() -> image::Limits {
     let mut l = image::Limits::default();
     l.max_image_width = Some(MAX_SIDE);

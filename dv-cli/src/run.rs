@@ -153,6 +153,15 @@ impl ModelArgs {
     }
 }
 
+impl ModelArgs {
+    /// The bundle, the method and a pipeline, in one step.
+    pub fn prepare(&self, keep_steps: bool) -> Result<(Pipeline, Method)> {
+        let bundle = self.bundle()?;
+        let method = self.method(&bundle)?;
+        Ok((self.pipeline(bundle, keep_steps)?, method))
+    }
+}
+
 /// One frame with `method`.
 pub fn frame(p: &mut Pipeline, left: &Rgb, right: &Rgb, method: &Method, seed: u64) -> Result<Output> {
     let l = Image::new(left.width, left.height, &left.data);
