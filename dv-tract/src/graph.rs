@@ -297,11 +297,32 @@ pub(crate) fn run(
     inputs: TVec<TValue>,
 ) -> Result<TVec<TValue>> {
     let go = || plan.run(inputs).map_err(|e| graph_err(file, e));
-    match executor {
+    let out = match executor {
         Some(ex) => tract_linalg::multithread::multithread_tract_scope(ex.clone(), go),
         None => go(),
+    };
+    clear_upper_vector_state();
+    out
+}
+
+/// tract's x86 kernels (AVX2 / AVX-512 assembly) return with the upper halves of the vector
+/// registers dirty. Until a `vzeroupper`, every SSE instruction of the code that follows — our
+/// volume construction, filter and regression, compiled for baseline x86-64 — carries a false
+/// dependency on them: measured 24x slower volume construction after a graph run (380 ms →
+/// 16 ms at 320x240, `dv bench`). Clearing the state after each graph run fixes that.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+fn clear_upper_vector_state() {
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX (checked above), and vzeroupper only zeroes bits 128 and up of
+        // the vector registers, which hold no live value here: code built for the SSE baseline
+        // never reads them.
+        unsafe { core::arch::x86_64::_mm256_zeroupper() };
     }
 }
+
+#[cfg(not(target_arch = "x86_64"))]
+fn clear_upper_vector_state() {}
 
 /// Copies a graph output into `out` as f32 (casting f16 outputs), checking its shape.
 pub(crate) fn output_into(file: &str, v: &TValue, want: &[usize], out: &mut Vec<f32>) -> Result<()> {
