@@ -85,7 +85,11 @@ fn run() -> Result<bool, dv_core::Error> {
 
 #[entry]
 fn main() -> ! {
-    hprintln!("dv-core on a Cortex-M7: sampler on a {}x{} toy plane, every preset", W, H);
+    hprintln!(
+        "dv-core on a Cortex-M7: sampler on a {}x{} toy plane, every preset",
+        W,
+        H
+    );
     let ok = matches!(run(), Ok(true));
     hprintln!("{}", if ok { "ok" } else { "FAILED" });
     debug::exit(if ok { debug::EXIT_SUCCESS } else { debug::EXIT_FAILURE });
