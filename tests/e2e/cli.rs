@@ -448,3 +448,76 @@ fn committed_nnef_bundle_is_the_conversion_of_the_onnx_bundle() {
         );
     }
 }
+
+/// Writes a KITTI 16-bit disparity PNG (value = d·256, 0 = unknown) from a PFM.
+fn kitti_gt(pfm: &Path, out: &Path) {
+    let (w, h, d) = read_pfm(pfm);
+    let px: Vec<u16> = d
+        .iter()
+        .map(|v| {
+            if v.is_finite() && *v > 0.0 {
+                (v * 256.0).round().min(65535.0) as u16
+            } else {
+                0
+            }
+        })
+        .collect();
+    image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w as u32, h as u32, px)
+        .unwrap()
+        .save(out)
+        .unwrap();
+}
+
+#[test]
+fn eval_reads_every_dataset_layout() {
+    // One synthetic frame laid out as each benchmark stores it; every format must find it,
+    // and the PFM layouts must score it exactly as the synthetic layout does.
+    let t = tempfile::tempdir().unwrap();
+    let (l, r, g) = frame(0);
+    let put = |rel: &str, src: &Path| {
+        let p = t.path().join(rel);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::copy(src, &p).unwrap();
+    };
+    put("mb/trainingQ/Scene/im0.png", &l);
+    put("mb/trainingQ/Scene/im1.png", &r);
+    put("mb/trainingQ/Scene/disp0GT.pfm", &g);
+    put("eth/two_view_training/scene1/im0.png", &l);
+    put("eth/two_view_training/scene1/im1.png", &r);
+    put("eth/two_view_training_gt/scene1/disp0GT.pfm", &g);
+    put("sf/frames_cleanpass/TEST/A/0000/left/0006.png", &l);
+    put("sf/frames_cleanpass/TEST/A/0000/right/0006.png", &r);
+    put("sf/disparity/TEST/A/0000/left/0006.pfm", &g);
+    put("k15/training/image_2/000000_10.png", &l);
+    put("k15/training/image_3/000000_10.png", &r);
+    put("k12/colored_0/000000_10.png", &l);
+    put("k12/colored_1/000000_10.png", &r);
+    std::fs::create_dir_all(t.path().join("k15/training/disp_occ_0")).unwrap();
+    std::fs::create_dir_all(t.path().join("k12/disp_occ")).unwrap();
+    kitti_gt(&g, &t.path().join("k15/training/disp_occ_0/000000_10.png"));
+    kitti_gt(&g, &t.path().join("k12/disp_occ/000000_10.png"));
+    let epe = |format: &str, dir: &Path| -> f64 {
+        let o = ok(&["eval", "--format", format, s(dir), "--json", "--preset", "base"]);
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let frames = v["methods"][0]["frames"].as_array().unwrap();
+        assert_eq!(frames.len(), 1, "{format}: {v}");
+        frames[0]["epe"].as_f64().unwrap()
+    };
+    let single = t.path().join("syn/0000");
+    put("syn/0000/left.png", &l);
+    put("syn/0000/right.png", &r);
+    put("syn/0000/disp.pfm", &g);
+    let want = epe("synthetic", single.parent().unwrap());
+    for (format, dir) in [
+        ("middlebury", "mb"),
+        ("eth3d", "eth/two_view_training"),
+        ("sceneflow", "sf"),
+    ] {
+        assert_eq!(epe(format, &t.path().join(dir)), want, "{format}");
+    }
+    // KITTI ground truth is quantised to 1/256 px: within 1/512 px of the PFM's EPE.
+    for (format, dir) in [("kitti2015", "k15"), ("kitti2012", "k12")] {
+        let e = epe(format, &t.path().join(dir));
+        assert!((e - want).abs() < 1.0 / 512.0 + 1e-9, "{format}: {e} vs {want}");
+    }
+}
