@@ -24,7 +24,8 @@ case "$board" in
   # glibc target linked statically: rustup's mirror here has no armv7 musl standard library.
   armv7) triple=armv7-unknown-linux-gnueabihf; cpu=cortex-a53; cc=arm-linux-gnueabihf-gcc; linker=arm-linux-gnueabihf-gcc ;;
   # Any x86_64 Linux (the static build users copy around; also the CI reference).
-  x86_64) triple=x86_64-unknown-linux-musl; cpu=x86-64-v2; cc=gcc; linker= ;;
+  # musl-gcc (Debian's musl-tools) compiles mimalloc against musl's headers.
+  x86_64) triple=x86_64-unknown-linux-musl; cpu=x86-64-v2; cc=musl-gcc; linker= ;;
   *) echo "unknown board '$board' (jetson-orin, pi5, pi4, armv7, x86_64)" >&2; exit 2 ;;
 esac
 

@@ -13,6 +13,11 @@ mod run;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
+// The static x86_64 build: musl's malloc is slow for tract's per-op buffers (see Cargo.toml).
+#[cfg(all(target_env = "musl", target_arch = "x86_64"))]
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// Stereo depth with DiffuVolume: a diffusion-model filter over the cost volume of a small
 /// stereo network, running on the CPU through tract. The reference model is built in.
 #[derive(Parser, Debug)]
