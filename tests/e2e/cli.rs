@@ -521,3 +521,19 @@ fn eval_reads_every_dataset_layout() {
         assert!((e - want).abs() < 1.0 / 512.0 + 1e-9, "{format}: {e} vs {want}");
     }
 }
+
+#[test]
+fn closed_stdout_ends_quietly() {
+    // `dv model info | head -1`: the reader goes away; dv must not panic.
+    use std::process::Stdio;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dv"))
+        .args(["model", "info"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take()); // close the read end before dv writes
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+}
