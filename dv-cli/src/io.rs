@@ -5,8 +5,8 @@ use anyhow::{anyhow, bail, Context, Result};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// Largest accepted image side (matches `dv_tract::pipeline::MAX_SIDE`).
-pub const MAX_SIDE: u32 = 8192;
+/// Largest accepted image side: the runtime's.
+pub const MAX_SIDE: u32 = dv_tract::pipeline::MAX_SIDE as u32;
 
 /// An RGB8 image, interleaved.
 #[derive(Debug, Clone)]

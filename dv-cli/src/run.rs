@@ -5,6 +5,7 @@ use crate::embedded;
 use crate::io::Rgb;
 use anyhow::{bail, Context, Result};
 use dv_tract::dv_core::config::{Config, Preset};
+use dv_tract::pipeline::{MAX_SIDE, MIN_SIDE};
 use dv_tract::{Bundle, Image, Options, Output, Pipeline, Precision};
 use std::path::PathBuf;
 
@@ -49,13 +50,14 @@ pub fn parse_precision(s: &str) -> Result<Precision, String> {
     s.parse().map_err(|e: dv_tract::Error| e.to_string())
 }
 
-/// Parses a frame size `WIDTHxHEIGHT`, each side 16 to 8192.
+/// Parses a frame size `WIDTHxHEIGHT`, each side within the runtime's limits (16 to 8192).
 pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
     let (w, h) = s.split_once(['x', 'X']).ok_or("expected WIDTHxHEIGHT, e.g. 640x480")?;
     let p = |v: &str| v.parse::<usize>().map_err(|_| format!("`{v}` is not a size"));
     let (w, h) = (p(w)?, p(h)?);
-    if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
-        return Err("each side must be 16 to 8192 pixels".into());
+    let sides = MIN_SIDE..=MAX_SIDE;
+    if !sides.contains(&w) || !sides.contains(&h) {
+        return Err(format!("each side must be {MIN_SIDE} to {MAX_SIDE} pixels"));
     }
     Ok((w, h))
 }

@@ -4,7 +4,7 @@
 use crate::bundle::{hex, Bundle};
 use crate::error::{Error, Result};
 use crate::graph::{int8_file, sized_file, Graph, NNEF_EXT};
-use crate::pipeline::input_shapes;
+use crate::pipeline::{input_shapes, padded, MAX_SIDE, MIN_SIDE};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 
@@ -30,21 +30,15 @@ pub fn to_nnef(bundle: &Bundle, sizes: &[(usize, usize)]) -> Result<(Bundle, Vec
         ));
     }
     let mult = m.pad_multiple;
-    let mut padded: Vec<(usize, usize)> = sizes
-        .iter()
-        .map(|&(w, h)| (w.div_ceil(mult) * mult, h.div_ceil(mult) * mult))
-        .collect();
+    let side_ok = |v: usize| (MIN_SIDE..=MAX_SIDE).contains(&v);
+    if sizes.is_empty() || sizes.iter().any(|&(w, h)| !side_ok(w) || !side_ok(h)) {
+        return Err(Error::Input(format!(
+            "NNEF conversion needs one or more sizes of {MIN_SIDE} to {MAX_SIDE} pixels a side"
+        )));
+    }
+    let mut padded: Vec<(usize, usize)> = sizes.iter().map(|&(w, h)| (padded(w, mult), padded(h, mult))).collect();
     padded.sort();
     padded.dedup();
-    if padded.is_empty()
-        || padded
-            .iter()
-            .any(|&(w, h)| w == 0 || h == 0 || w > crate::pipeline::MAX_SIDE || h > crate::pipeline::MAX_SIDE)
-    {
-        return Err(Error::Input(
-            "NNEF conversion needs one or more sizes of 1 to 8192 pixels a side".into(),
-        ));
-    }
     let manifest_err = |s: &str| Error::Manifest(s.to_string());
     let text = std::str::from_utf8(bundle.file("model.toml")?).map_err(|_| manifest_err("not UTF-8"))?;
     let mut table: toml::Table = toml::from_str(text).map_err(|e| Error::Manifest(e.message().to_string()))?;

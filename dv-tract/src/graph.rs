@@ -12,6 +12,7 @@ use std::fmt;
 use std::str::FromStr;
 use std::sync::Arc;
 use tract_nnef::prelude::*;
+use tract_nnef::tract_core::model::Graph as Graph_;
 
 /// Arithmetic precision of the graph runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -129,8 +130,6 @@ where
         })
         .collect()
 }
-
-use tract_nnef::tract_core::model::Graph as Graph_;
 
 fn check_names(file: &str, what: &str, got: Vec<String>, want: &[String]) -> Result<()> {
     if got != want {

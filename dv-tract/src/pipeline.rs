@@ -188,12 +188,15 @@ pub(crate) fn input_shapes(channels: usize) -> [(usize, usize, usize); 3] {
 }
 
 /// Padded size of one side.
-fn padded(side: usize, multiple: usize) -> usize {
+pub(crate) fn padded(side: usize, multiple: usize) -> usize {
     side.div_ceil(multiple) * multiple
 }
 
 /// Largest accepted input side.
 pub const MAX_SIDE: usize = 8192;
+
+/// Smallest accepted input side.
+pub const MIN_SIDE: usize = 16;
 
 impl Pipeline {
     /// Parses the bundle's graphs and checks their interfaces.
@@ -252,9 +255,9 @@ impl Pipeline {
             )));
         }
         let (w, h) = (left.width, left.height);
-        if w < 16 || h < 16 || w > MAX_SIDE || h > MAX_SIDE {
+        if w < MIN_SIDE || h < MIN_SIDE || w > MAX_SIDE || h > MAX_SIDE {
             return Err(Error::Input(format!(
-                "{w}x{h} is outside 16..={MAX_SIDE} pixels per side"
+                "{w}x{h} is outside {MIN_SIDE}..={MAX_SIDE} pixels per side"
             )));
         }
         for (name, im) in [("left", left), ("right", right)] {

@@ -477,25 +477,47 @@ fn eval_reads_every_dataset_layout() {
     let put = |rel: &str, src: &Path| {
         let p = t.path().join(rel);
         std::fs::create_dir_all(p.parent().unwrap()).unwrap();
-        std::fs::copy(src, &p).unwrap();
+        // A KITTI layout stores its ground truth as a 16-bit PNG.
+        if rel.ends_with(".png") && src == g.as_path() {
+            kitti_gt(src, &p);
+        } else {
+            std::fs::copy(src, &p).unwrap();
+        }
     };
-    put("mb/trainingQ/Scene/im0.png", &l);
-    put("mb/trainingQ/Scene/im1.png", &r);
-    put("mb/trainingQ/Scene/disp0GT.pfm", &g);
-    put("eth/two_view_training/scene1/im0.png", &l);
-    put("eth/two_view_training/scene1/im1.png", &r);
-    put("eth/two_view_training_gt/scene1/disp0GT.pfm", &g);
-    put("sf/frames_cleanpass/TEST/A/0000/left/0006.png", &l);
-    put("sf/frames_cleanpass/TEST/A/0000/right/0006.png", &r);
-    put("sf/disparity/TEST/A/0000/left/0006.pfm", &g);
-    put("k15/training/image_2/000000_10.png", &l);
-    put("k15/training/image_3/000000_10.png", &r);
-    put("k12/colored_0/000000_10.png", &l);
-    put("k12/colored_1/000000_10.png", &r);
-    std::fs::create_dir_all(t.path().join("k15/training/disp_occ_0")).unwrap();
-    std::fs::create_dir_all(t.path().join("k12/disp_occ")).unwrap();
-    kitti_gt(&g, &t.path().join("k15/training/disp_occ_0/000000_10.png"));
-    kitti_gt(&g, &t.path().join("k12/disp_occ/000000_10.png"));
+    // (left, right, ground truth) as each benchmark names them.
+    let layouts = [
+        [
+            "mb/trainingQ/Scene/im0.png",
+            "mb/trainingQ/Scene/im1.png",
+            "mb/trainingQ/Scene/disp0GT.pfm",
+        ],
+        [
+            "eth/two_view_training/scene1/im0.png",
+            "eth/two_view_training/scene1/im1.png",
+            "eth/two_view_training_gt/scene1/disp0GT.pfm",
+        ],
+        [
+            "sf/frames_cleanpass/TEST/A/0000/left/0006.png",
+            "sf/frames_cleanpass/TEST/A/0000/right/0006.png",
+            "sf/disparity/TEST/A/0000/left/0006.pfm",
+        ],
+        [
+            "k15/training/image_2/000000_10.png",
+            "k15/training/image_3/000000_10.png",
+            "k15/training/disp_occ_0/000000_10.png",
+        ],
+        [
+            "k12/colored_0/000000_10.png",
+            "k12/colored_1/000000_10.png",
+            "k12/disp_occ/000000_10.png",
+        ],
+        ["syn/0000/left.png", "syn/0000/right.png", "syn/0000/disp.pfm"],
+    ];
+    for [lp, rp, gp] in layouts {
+        put(lp, &l);
+        put(rp, &r);
+        put(gp, &g);
+    }
     let epe = |format: &str, dir: &Path| -> f64 {
         let o = ok(&["eval", "--format", format, s(dir), "--json", "--preset", "base"]);
         let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -503,11 +525,7 @@ fn eval_reads_every_dataset_layout() {
         assert_eq!(frames.len(), 1, "{format}: {v}");
         frames[0]["epe"].as_f64().unwrap()
     };
-    let single = t.path().join("syn/0000");
-    put("syn/0000/left.png", &l);
-    put("syn/0000/right.png", &r);
-    put("syn/0000/disp.pfm", &g);
-    let want = epe("synthetic", single.parent().unwrap());
+    let want = epe("synthetic", &t.path().join("syn"));
     for (format, dir) in [
         ("middlebury", "mb"),
         ("eth3d", "eth/two_view_training"),
