@@ -3,7 +3,12 @@
     python -m models.train --stage base --minutes 30 --out runs/ref
     python -m models.train --stage dv   --minutes 20 --out runs/ref
 
-Stage ``base`` trains encoder + base aggregator with smooth-L1 on ``0 < gt < maxdisp``.
+Stage ``base`` trains encoder + base aggregator with smooth-L1 on ``0 < gt < maxdisp``, plus
+(``--ce``, default 1.0) a cross-entropy term on the 1/4-resolution cost against the two-hot of
+the ground truth placed where the regression puts it (bin ``(d − 1.5)/4``, DESIGN §1.2's
+half-bin note). Smooth-L1 on a soft-argmin gives a wrong multimodal distribution only a weak
+gradient; the dense per-bin term makes the net learn to *match* far sooner, which is what a
+one-hour CPU budget needs. ``--ce 0`` is the plain DESIGN §1.6 loss.
 Stage ``dv`` freezes the encoder, copies the base aggregator's weights into the DV aggregator
 and trains it with the time MLP under the forward process: one ``t ~ U{0..T−1}`` per batch,
 ``x_t = sqrt(ᾱ_t)·(2·twohot(gt)−1) + sqrt(1−ᾱ_t)·ε``, ``W = filter(x_t, b(t))``.
@@ -58,6 +63,18 @@ def disparity_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return F.smooth_l1_loss(pred[mask], gt[mask])
 
 
+def ce_loss(cost: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of softmax(cost) over L against the two-hot of ``gt`` at bin (d − 1.5)/4.
+
+    cost [B,L,h,w] logits, gt [B,H,W] full-resolution disparity. Only 1/4-res pixels whose 4×4
+    block is fully valid (``0 < gt < maxdisp``) count."""
+    target = net.twohot(gt - 1.5)
+    valid = ((gt > 0) & (gt < net.MAXDISP)).float().unsqueeze(1)
+    keep = F.avg_pool2d(valid, 4)[:, 0] > 0.999
+    nll = -(target * F.log_softmax(cost, dim=1)).sum(1)
+    return nll[keep].mean() if bool(keep.any()) else cost.sum() * 0
+
+
 def q_sample_filter(disp: torch.Tensor, t: int, tmlp: net.TimeMLP, ab: np.ndarray, gen: torch.Generator) -> torch.Tensor:
     """The forward process on the ground-truth two-hot, then the filter W(x_t, t).
 
@@ -82,6 +99,7 @@ def main() -> None:
     p.add_argument("--pool", type=int, default=4000, help="distinct training scenes")
     p.add_argument("--pixels", type=int, default=8192, help="supervised pixels per image")
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--ce", type=float, default=1.0, help="weight of the 1/4-res cross-entropy term (0: smooth-L1 only)")
     p.add_argument("--ckpt-every", type=int, default=100)
     p.add_argument("--log-every", type=int, default=20)
     p.add_argument("--threads", type=int, default=2)
@@ -124,7 +142,7 @@ def main() -> None:
     ab = net.cosine_alphas_cumprod()
     log = open(os.path.join(a.out, f"{a.stage}.log"), "a")
     t0 = time.time()
-    run_loss, run_epe, n = 0.0, 0.0, 0
+    run_loss, run_epe, run_ce, n = 0.0, 0.0, 0.0, 0
 
     def save(it: int) -> None:
         state = {"iter": it, "encoder": enc.state_dict(), "opt": opt.state_dict()}
@@ -158,12 +176,15 @@ def main() -> None:
             cost = dv_agg(vol, filt)
         # The loss sees the exact regression at a random subset of pixels (regress_at), which
         # is ~30x cheaper than materialising the full maxdisp x H x W probability volume.
+        ce = ce_loss(cost, disp) if a.ce > 0 else None
         b, hh, ww = disp.shape
         ys = torch.randint(0, hh, (b, a.pixels), generator=gen).to(dev)
         xs = torch.randint(0, ww, (b, a.pixels), generator=gen).to(dev)
         pred = net.regress_at(cost, ys, xs)
         disp = torch.gather(disp.reshape(b, -1), 1, ys * ww + xs)
         loss = disparity_loss(pred, disp)
+        if ce is not None:
+            loss = loss + a.ce * ce
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -171,14 +192,15 @@ def main() -> None:
         with torch.no_grad():
             m = (disp > 0) & (disp < net.MAXDISP)
             run_epe += float((pred - disp).abs()[m].mean())
-        run_loss += float(loss)
+        run_loss += float(loss.detach())
+        run_ce += float(ce) if ce is not None else 0.0
         n += 1
         if it % a.log_every == 0:
-            line = f"iter {it} loss {run_loss / n:.4f} epe {run_epe / n:.3f} elapsed_s {time.time() - t0:.0f}"
+            line = f"iter {it} loss {run_loss / n:.4f} epe {run_epe / n:.3f} ce {run_ce / n:.3f} elapsed_s {time.time() - t0:.0f}"
             print(line, flush=True)
             log.write(line + "\n")
             log.flush()
-            run_loss, run_epe, n = 0.0, 0.0, 0
+            run_loss, run_epe, run_ce, n = 0.0, 0.0, 0.0, 0
         if it % a.ckpt_every == 0:
             save(it)
     save(it)

@@ -65,10 +65,92 @@ pub struct InferArgs {
     /// Also write the per-pixel uncertainty in pixels (.pfm or .png)
     #[arg(long, value_name = "FILE")]
     pub uncertainty: Option<PathBuf>,
+    /// Also write every DDIM step into DIR (created if missing): step_K_disparity.pfm,
+    /// step_K_uncertainty.pfm and steps.json (t, the filter's mean entropy, and the filter at
+    /// the --probe pixel)
+    #[arg(long, value_name = "DIR")]
+    pub save_steps: Option<PathBuf>,
+    /// The pixel whose filter steps.json records (default: the image centre)
+    #[arg(long, value_name = "X,Y", value_parser = parse_point, requires = "save_steps")]
+    pub probe: Option<(usize, usize)>,
     #[command(flatten)]
     pub colors: ColorArgs,
     #[command(flatten)]
     pub model: ModelArgs,
+}
+
+fn parse_point(s: &str) -> std::result::Result<(usize, usize), String> {
+    let (x, y) = s.split_once(',').ok_or("expected X,Y (pixels)")?;
+    let num = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .map_err(|_| format!("`{v}` is not a pixel coordinate"))
+    };
+    Ok((num(x)?, num(y)?))
+}
+
+/// The files of `--save-steps`: their paths, and the bytes of each once the frame has run.
+struct StepFiles {
+    dir: PathBuf,
+    steps: usize,
+    /// The probe pixel, inside the image.
+    probe: (usize, usize),
+}
+
+impl StepFiles {
+    fn paths(&self) -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = (0..self.steps)
+            .flat_map(|k| {
+                [
+                    self.dir.join(format!("step_{k}_disparity.pfm")),
+                    self.dir.join(format!("step_{k}_uncertainty.pfm")),
+                ]
+            })
+            .collect();
+        v.push(self.dir.join("steps.json"));
+        v
+    }
+
+    fn stage(&self, out: &mut Outputs, o: &dv_tract::Output) -> Result<()> {
+        let (x, y) = self.probe;
+        let paths = self.paths();
+        let mut records = Vec::new();
+        for (k, st) in o.steps.iter().enumerate() {
+            out.stage(
+                &paths[2 * k],
+                &io::pfm_bytes(&Map::new(o.width, o.height, st.disparity.clone())),
+            )?;
+            out.stage(
+                &paths[2 * k + 1],
+                &io::pfm_bytes(&Map::new(o.width, o.height, st.uncertainty.clone())),
+            )?;
+            // The probe's 1/4-resolution cell (the filter lives on the padded grid).
+            let cell = (y / 4).min(st.grid.0 - 1) * st.grid.1 + (x / 4).min(st.grid.1 - 1);
+            let cells = st.grid.0 * st.grid.1;
+            let column: Vec<f32> = st.filter[cell..].iter().step_by(cells).copied().collect();
+            records.push(serde_json::json!({
+                "index": k,
+                "t": st.t,
+                "t_next": st.t_next,
+                "mean_entropy": st.entropy,
+                "probe_entropy": dv_tract::dv_core::filter::entropy(&st.filter, column.len(), cell)?,
+                "probe_filter": column,
+                "probe_disparity": st.disparity[y * o.width + x],
+                "probe_uncertainty": st.uncertainty[y * o.width + x],
+            }));
+        }
+        let doc = serde_json::json!({
+            "width": o.width,
+            "height": o.height,
+            "probe": [x, y],
+            "entropy_unit": "nats",
+            "steps": records,
+        });
+        out.stage(
+            paths.last().expect("steps.json"),
+            serde_json::to_string_pretty(&doc)?.as_bytes(),
+        )
+    }
 }
 
 fn check_png(path: &Path) -> Result<()> {
@@ -79,21 +161,8 @@ fn check_png(path: &Path) -> Result<()> {
 }
 
 pub fn infer(a: InferArgs) -> Result<ExitCode> {
-    // Every output is checked before any work: a bad path fails in milliseconds.
-    let mut out = Outputs::new(&[&a.left, &a.right]);
-    let mut all: Vec<&Path> = vec![&a.output];
-    all.extend(a.color.as_deref());
-    all.extend(a.uncertainty.as_deref());
-    for p in &all {
-        out.check(p, &all)?;
-    }
-    io::check_disparity_path(&a.output)?;
-    if let Some(u) = &a.uncertainty {
-        io::check_disparity_path(u)?;
-    }
-    if let Some(c) = &a.color {
-        check_png(c)?;
-    }
+    // Inputs and every output are checked before any graph work: a bad path fails in
+    // milliseconds, and nothing is written unless the whole frame succeeds.
     let left = io::read_rgb(&a.left)?;
     let right = io::read_rgb(&a.right)?;
     if (left.width, left.height) != (right.width, right.height) {
@@ -107,8 +176,47 @@ pub fn infer(a: InferArgs) -> Result<ExitCode> {
             right.height
         );
     }
-    let (mut p, method) = a.model.prepare(false)?;
+    let mut out = Outputs::new(&[&a.left, &a.right]);
+    let bundle = a.model.bundle()?;
+    let method = a.model.method(&bundle)?;
+    let step_files = match &a.save_steps {
+        Some(dir) => {
+            if method.steps() == 0 {
+                bail!("--save-steps: {} has no DDIM steps to save", method.name());
+            }
+            let (x, y) = a.probe.unwrap_or((left.width / 2, left.height / 2));
+            if x >= left.width || y >= left.height {
+                bail!("--probe {x},{y} is outside the {}x{} image", left.width, left.height);
+            }
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            Some(StepFiles {
+                dir: dir.clone(),
+                steps: method.steps(),
+                probe: (x, y),
+            })
+        }
+        None => None,
+    };
+    let step_paths = step_files.as_ref().map(StepFiles::paths).unwrap_or_default();
+    let mut all: Vec<&Path> = vec![&a.output];
+    all.extend(a.color.as_deref());
+    all.extend(a.uncertainty.as_deref());
+    all.extend(step_paths.iter().map(PathBuf::as_path));
+    for p in &all {
+        out.check(p, &all)?;
+    }
+    io::check_disparity_path(&a.output)?;
+    if let Some(u) = &a.uncertainty {
+        io::check_disparity_path(u)?;
+    }
+    if let Some(c) = &a.color {
+        check_png(c)?;
+    }
+    let mut p = a.model.pipeline(bundle, step_files.is_some())?;
     let o = run::frame(&mut p, &left, &right, &method, a.model.seed)?;
+    if let Some(sf) = &step_files {
+        sf.stage(&mut out, &o)?;
+    }
     let disp = Map::new(o.width, o.height, o.disparity);
     out.stage(&a.output, &io::disparity_bytes(&a.output, &disp)?)?;
     if let Some(u) = &a.uncertainty {

@@ -80,6 +80,14 @@ impl Method {
         }
     }
 
+    /// How many DDIM steps (aggregator passes after the base) it runs.
+    pub fn steps(&self) -> usize {
+        match self {
+            Method::Base => 0,
+            Method::Sampler(_, c) => c.steps,
+        }
+    }
+
     /// A preset name (or `base`).
     pub fn preset(name: &str) -> Result<Method> {
         if name == "base" {

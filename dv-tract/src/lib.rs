@@ -30,4 +30,4 @@ pub use convert::to_nnef;
 pub use dv_core;
 pub use error::{Error, Result};
 pub use graph::Precision;
-pub use pipeline::{Image, Options, Output, Pipeline, Timings};
+pub use pipeline::{Image, Options, Output, Pipeline, Step, Timings};

@@ -101,8 +101,8 @@ pub struct Output {
     pub uncertainty: Vec<f32>,
     /// The base network's disparity.
     pub base: Vec<f32>,
-    /// Each step's disparity, when [`Options::keep_steps`] is set.
-    pub steps: Vec<Vec<f32>>,
+    /// Every DDIM step's record, when [`Options::keep_steps`] is set.
+    pub steps: Vec<Step>,
     /// Stage timings.
     pub timings: Timings,
 }
@@ -471,16 +471,29 @@ impl Pipeline {
         let mut ws = Workspace::<LEVELS>::new(f.grid, config, &mut slab)?;
         let keep = self.options.keep_steps;
         let mut steps = Vec::new();
+        let mut observed = Ok(());
         sampler
             .run_observed(&view, &mut graphs, noise, &mut ws, |r| {
-                if keep {
-                    steps.push(f.crop(r.disparity));
+                if keep && observed.is_ok() {
+                    match dv_core::filter::mean_entropy(r.filter, LEVELS) {
+                        Ok(entropy) => steps.push(Step {
+                            t: r.t,
+                            t_next: r.t_next,
+                            disparity: f.crop(r.disparity),
+                            uncertainty: f.crop(r.uncertainty),
+                            filter: r.filter.to_vec(),
+                            grid: (f.grid.h(), f.grid.w()),
+                            entropy,
+                        }),
+                        Err(e) => observed = Err(e),
+                    }
                 }
             })
             .map_err(|e| match e {
                 dv_core::SampleError::Core(c) => Error::Core(c),
                 dv_core::SampleError::Aggregator(a) => a,
             })?;
+        observed?;
         timings.sampler = t0.elapsed();
         timings.base = graphs.base_time;
         timings.passes = graphs.passes;
@@ -497,6 +510,25 @@ impl Pipeline {
             },
         })
     }
+}
+
+/// One DDIM step of a frame (kept with [`Options::keep_steps`]).
+#[derive(Debug, Clone)]
+pub struct Step {
+    /// The step's time `t`.
+    pub t: usize,
+    /// The next time (`-1` on the last step).
+    pub t_next: i32,
+    /// The step's disparity (input size).
+    pub disparity: Vec<f32>,
+    /// The step's uncertainty (input size).
+    pub uncertainty: Vec<f32>,
+    /// The step's filter `W`, `[L][h][w]` on the padded 1/4-resolution grid.
+    pub filter: Vec<f32>,
+    /// The grid of `filter`: `(h, w)` cells (the padded input over 4).
+    pub grid: (usize, usize),
+    /// Mean over cells of the filter's entropy in nats ([`dv_core::filter::mean_entropy`]).
+    pub entropy: f32,
 }
 
 /// A frame up to its cost volume.

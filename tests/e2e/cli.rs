@@ -135,6 +135,55 @@ fn infer_pfm_equals_dv_tract_bit_for_bit_and_png_is_kitti() {
 }
 
 #[test]
+fn save_steps_writes_every_step_and_its_filter_entropy() {
+    let t = tempfile::tempdir().unwrap();
+    let (l, r, _) = frame(1);
+    let out = t.path().join("d.pfm");
+    let steps = t.path().join("steps");
+    // Without integration the frame's answer is the last step's, so the two files must agree.
+    let args = ["infer", s(&l), s(&r), "-o", s(&out), "--save-steps", s(&steps)];
+    ok(&[&args[..], &["--probe", "40,30", "--no-integration"]].concat());
+    let (w, h, last) = read_pfm(&steps.join("step_4_disparity.pfm"));
+    assert_eq!((w, h), (160, 64));
+    assert_eq!(read_pfm(&out).2, last);
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(steps.join("steps.json")).unwrap()).unwrap();
+    assert_eq!(doc["probe"], serde_json::json!([40, 30]));
+    let st = doc["steps"].as_array().unwrap();
+    let ts: Vec<i64> = st.iter().map(|x| x["t"].as_i64().unwrap()).collect();
+    assert_eq!(ts, [999, 799, 599, 399, 199]); // DESIGN §1.1, S = 5
+    let max = (dv_tract::LEVELS as f64).ln();
+    for x in st {
+        let (mean, probe) = (
+            x["mean_entropy"].as_f64().unwrap(),
+            x["probe_entropy"].as_f64().unwrap(),
+        );
+        assert!(
+            (0.0..=max + 1e-6).contains(&mean) && (0.0..=max + 1e-6).contains(&probe),
+            "{x}"
+        );
+        let f: Vec<f64> = x["probe_filter"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert_eq!(f.len(), dv_tract::LEVELS);
+        assert!(f.iter().all(|v| (0.0..=1.0).contains(v)));
+        // The entropy recomputed here from the recorded filter column.
+        let sum: f64 = f.iter().sum();
+        let hh: f64 = f
+            .iter()
+            .filter(|&&v| v > 0.0)
+            .map(|v| -(v / sum) * (v / sum).ln())
+            .sum();
+        assert!((hh - probe).abs() < 1e-4, "{hh} vs {probe}");
+        let u = read_pfm(&steps.join(format!("step_{}_uncertainty.pfm", x["index"]))).2;
+        assert!((x["probe_uncertainty"].as_f64().unwrap() - f64::from(u[30 * 160 + 40])).abs() < 1e-5);
+    }
+}
+
+#[test]
 fn base_preset_and_seeds() {
     let t = tempfile::tempdir().unwrap();
     let (l, r, _) = frame(1);
@@ -416,6 +465,18 @@ fn bad_input_fails_cleanly() {
             "checksum mismatch",
         ),
         (vec!["infer", ls, rs, "-o", o, "--model", gts], "archive"),
+        (
+            vec!["infer", ls, rs, "-o", o, "--save-steps", dir, "--probe", "5000,1"],
+            "outside the",
+        ),
+        (
+            vec!["infer", ls, rs, "-o", o, "--save-steps", dir, "--probe", "x"],
+            "X,Y",
+        ),
+        (
+            vec!["infer", ls, rs, "-o", o, "--save-steps", dir, "--preset", "base"],
+            "no DDIM steps",
+        ),
         (vec!["eval", "--format", "kitti2015", syn], "image_2"),
         (vec!["eval", "--format", "synthetic", "/no/such/dir"], "not a folder"),
         (vec!["bench", "--size", "5x5"], "16 to 8192"),

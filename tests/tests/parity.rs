@@ -93,7 +93,7 @@ fn base_and_full_chain_match_pytorch() {
     assert!(eb < 1e-3);
     for (i, st) in out.steps.iter().enumerate() {
         let (_, want) = read_npy(&format!("step_{i:02}_disparity"));
-        println!("step {i}: mean |diff| = {:.2e} px", mean_abs(st, &want));
+        println!("step {i}: mean |diff| = {:.2e} px", mean_abs(&st.disparity, &want));
     }
     let (_, dv) = read_npy("dv_disparity");
     let ed = mean_abs(&out.disparity, &dv);
