@@ -41,8 +41,8 @@ def fill_holes(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return out
 
 
-def run_sgbm(left: np.ndarray, right: np.ndarray, block: int, p1: int, p2: int, uniq: int, maxdisp: int = 192) -> np.ndarray:
-    """Filled SGBM disparity (pixels) of an RGB uint8 pair."""
+def run_sgbm(left: np.ndarray, right: np.ndarray, block: int, p1: int, p2: int, uniq: int, maxdisp: int = 192, fill: bool = True) -> np.ndarray:
+    """Filled SGBM disparity (pixels) of an RGB uint8 pair (``fill=False``: raw, −1 = no match)."""
     import cv2
 
     sgbm = cv2.StereoSGBM_create(
@@ -63,7 +63,7 @@ def run_sgbm(left: np.ndarray, right: np.ndarray, block: int, p1: int, p2: int, 
     lp, rp = np.pad(left, pad, mode="edge"), np.pad(right, pad, mode="edge")
     raw = sgbm.compute(lp[..., ::-1].copy(), rp[..., ::-1].copy()).astype(np.float32)[:, maxdisp:] / 16.0
     valid = raw >= 0
-    return fill_holes(raw, valid)
+    return fill_holes(raw, valid) if fill else np.where(valid, raw, -1.0).astype(np.float32)
 
 
 def evaluate_split(split: str, count: int, params: dict, height: int, width: int) -> dict:

@@ -1,14 +1,28 @@
 """Training: the base network, then the DiffuVolume aggregator (DESIGN §1.6).
 
-    python -m models.train --stage base --minutes 30 --out runs/ref
-    python -m models.train --stage dv   --minutes 20 --out runs/ref
+    python -m models.train --stage match --minutes 15 --lr 3e-3 --out runs/ref
+    python -m models.train --stage base  --minutes 45 --out runs/ref
+    python -m models.train --stage dv    --minutes 20 --lr 5e-4 --out runs/ref
+
+Stage ``match`` trains the encoder alone so that its group-wise correlation *matches*: a
+cross-entropy of softmax over the ``L`` levels of the raw correlation (mean over groups)
+against the two-hot of the ground truth at bin ``d/4`` (level ``l`` of the volume compares
+pixels ``4l`` apart). It is cheap (no 3-D network) and was what made the small encoder learn
+to match at all: trained jointly from scratch (smooth-L1 through the aggregator, 4 800
+iterations) its correlation stayed near chance — winner-take-all 88 % bad-3 at 1/4 on val,
+worse than 3×3 SAD on raw pooled pixels (67 %) — while 200 ``match`` iterations from scratch
+already reached 74 % and falling. Stage ``base`` starts its encoder from ``OUT/match.pt``.
 
 Stage ``base`` trains encoder + base aggregator with smooth-L1 on ``0 < gt < maxdisp``, plus
 (``--ce``, default 1.0) a cross-entropy term on the 1/4-resolution cost against the two-hot of
 the ground truth placed where the regression puts it (bin ``(d − 1.5)/4``, DESIGN §1.2's
 half-bin note). Smooth-L1 on a soft-argmin gives a wrong multimodal distribution only a weak
 gradient; the dense per-bin term makes the net learn to *match* far sooner, which is what a
-one-hour CPU budget needs. ``--ce 0`` is the plain DESIGN §1.6 loss.
+one-hour CPU budget needs. ``--corr-ce`` (default 1.0, base stage only) adds the same term on
+the raw group-wise correlation (the mean over groups, before any aggregation): it hands the
+encoder a direct matching signal, as ACVNet pre-trains its attention volume; without it the
+small encoder's correlation stayed near chance (winner-take-all 87 % bad-3 at 1/4 after
+4 000 iterations). ``--ce 0 --corr-ce 0`` is the plain DESIGN §1.6 loss.
 Stage ``dv`` freezes the encoder, copies the base aggregator's weights into the DV aggregator
 and trains it with the time MLP under the forward process: one ``t ~ U{0..T−1}`` per batch,
 ``x_t = sqrt(ᾱ_t)·(2·twohot(gt)−1) + sqrt(1−ᾱ_t)·ε``, ``W = filter(x_t, b(t))``.
@@ -63,12 +77,13 @@ def disparity_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return F.smooth_l1_loss(pred[mask], gt[mask])
 
 
-def ce_loss(cost: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy of softmax(cost) over L against the two-hot of ``gt`` at bin (d − 1.5)/4.
+def ce_loss(cost: torch.Tensor, gt: torch.Tensor, offset: float = 1.5) -> torch.Tensor:
+    """Cross-entropy of softmax(cost) over L against the two-hot of ``gt`` at bin (d − offset)/4.
 
-    cost [B,L,h,w] logits, gt [B,H,W] full-resolution disparity. Only 1/4-res pixels whose 4×4
-    block is fully valid (``0 < gt < maxdisp``) count."""
-    target = net.twohot(gt - 1.5)
+    cost [B,L,h,w] logits, gt [B,H,W] full-resolution disparity. ``offset`` 1.5 is where the
+    regression's upsampling puts bin k (4k + 1.5); 0 is the raw volume's own convention. Only
+    1/4-res pixels whose 4×4 block is fully valid (``0 < gt < maxdisp``) count."""
+    target = net.twohot(gt - offset)
     valid = ((gt > 0) & (gt < net.MAXDISP)).float().unsqueeze(1)
     keep = F.avg_pool2d(valid, 4)[:, 0] > 0.999
     nll = -(target * F.log_softmax(cost, dim=1)).sum(1)
@@ -89,7 +104,7 @@ def q_sample_filter(disp: torch.Tensor, t: int, tmlp: net.TimeMLP, ab: np.ndarra
 def main() -> None:
     """Command line (see module docs)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--stage", choices=["base", "dv"], required=True)
+    p.add_argument("--stage", choices=["match", "base", "dv"], required=True)
     p.add_argument("--out", default="runs/ref")
     p.add_argument("--iters", type=int, default=100_000)
     p.add_argument("--minutes", type=float, default=30.0)
@@ -100,6 +115,7 @@ def main() -> None:
     p.add_argument("--pixels", type=int, default=8192, help="supervised pixels per image")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--ce", type=float, default=1.0, help="weight of the 1/4-res cross-entropy term (0: smooth-L1 only)")
+    p.add_argument("--corr-ce", type=float, default=1.0, help="weight of the cross-entropy on the raw correlation (base stage)")
     p.add_argument("--ckpt-every", type=int, default=100)
     p.add_argument("--log-every", type=int, default=20)
     p.add_argument("--threads", type=int, default=2)
@@ -114,8 +130,14 @@ def main() -> None:
     tmlp, dv_agg = net.TimeMLP().to(dev), net.Aggregator().to(dev)
     ckpt_path = os.path.join(a.out, f"{a.stage}.pt")
     start_it = 0
-    if a.stage == "base":
+    match_path = os.path.join(a.out, "match.pt")
+    if a.stage == "match":
+        params = list(enc.parameters())
+    elif a.stage == "base":
         params = list(enc.parameters()) + list(base_agg.parameters())
+        if not os.path.exists(ckpt_path) and os.path.exists(match_path):
+            enc.load_state_dict(torch.load(match_path, map_location=dev)["encoder"])
+            print(f"encoder from {match_path}")
     else:
         base = torch.load(os.path.join(a.out, "base.pt"), map_location=dev)
         enc.load_state_dict(base["encoder"])
@@ -131,7 +153,7 @@ def main() -> None:
         enc.load_state_dict(ck["encoder"])
         if a.stage == "base":
             base_agg.load_state_dict(ck["aggregator"])
-        else:
+        elif a.stage == "dv":
             dv_agg.load_state_dict(ck["dv_aggregator"])
             tmlp.load_state_dict(ck["time_mlp"])
         opt.load_state_dict(ck["opt"])
@@ -142,13 +164,13 @@ def main() -> None:
     ab = net.cosine_alphas_cumprod()
     log = open(os.path.join(a.out, f"{a.stage}.log"), "a")
     t0 = time.time()
-    run_loss, run_epe, run_ce, n = 0.0, 0.0, 0.0, 0
+    run_loss, run_epe, run_ce, run_corr, n = 0.0, 0.0, 0.0, 0.0, 0
 
     def save(it: int) -> None:
         state = {"iter": it, "encoder": enc.state_dict(), "opt": opt.state_dict()}
         if a.stage == "base":
             state["aggregator"] = base_agg.state_dict()
-        else:
+        elif a.stage == "dv":
             state.update(aggregator=base_agg.state_dict(), dv_aggregator=dv_agg.state_dict(), time_mlp=tmlp.state_dict())
         torch.save(state, ckpt_path + ".tmp")
         os.replace(ckpt_path + ".tmp", ckpt_path)
@@ -162,12 +184,40 @@ def main() -> None:
         left, right, disp = data.get(it)
         left, right, disp = left.to(dev), right.to(dev), disp.to(dev)
         gen = torch.Generator().manual_seed(it)
+        if a.stage == "match":
+            enc.train()
+            corr = net.build_volume(*enc(left, right))[:, : net.GROUPS].mean(1)
+            loss = ce_loss(corr, disp, offset=0.0)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            it += 1
+            with torch.no_grad():
+                # Winner-take-all bad-3 (0.75 bins) at 1/4 on in-frame pixels of the batch.
+                gt4 = F.interpolate(disp.unsqueeze(1), scale_factor=0.25, mode="bilinear")[:, 0] / 4
+                xs = torch.arange(gt4.shape[-1], device=dev).view(1, 1, -1)
+                m = (gt4 > 0) & (gt4 < xs)
+                run_epe += float(((corr.argmax(1).float() - gt4).abs()[m] > 0.75).float().mean())
+            run_corr += float(loss.detach())
+            run_loss += float(loss.detach())
+            n += 1
+            if it % a.log_every == 0:
+                line = f"iter {it} corr_ce {run_corr / n:.3f} wta_bad3 {run_epe / n:.3f} elapsed_s {time.time() - t0:.0f}"
+                print(line, flush=True)
+                log.write(line + "\n")
+                log.flush()
+                run_loss, run_epe, run_ce, run_corr, n = 0.0, 0.0, 0.0, 0.0, 0
+            if it % a.ckpt_every == 0:
+                save(it)
+            continue
         if a.stage == "base":
             enc.train()
             base_agg.train()
             vol = net.build_volume(*enc(left, right))
             cost = base_agg(vol)
+            corr_ce = ce_loss(vol[:, : net.GROUPS].mean(1), disp, offset=0.0) if a.corr_ce > 0 else None
         else:
+            corr_ce = None
             dv_agg.train()
             with torch.no_grad():
                 vol = net.build_volume(*enc(left, right))
@@ -185,6 +235,8 @@ def main() -> None:
         loss = disparity_loss(pred, disp)
         if ce is not None:
             loss = loss + a.ce * ce
+        if corr_ce is not None:
+            loss = loss + a.corr_ce * corr_ce
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -193,14 +245,15 @@ def main() -> None:
             m = (disp > 0) & (disp < net.MAXDISP)
             run_epe += float((pred - disp).abs()[m].mean())
         run_loss += float(loss.detach())
-        run_ce += float(ce) if ce is not None else 0.0
+        run_ce += float(ce.detach()) if ce is not None else 0.0
+        run_corr += float(corr_ce.detach()) if corr_ce is not None else 0.0
         n += 1
         if it % a.log_every == 0:
-            line = f"iter {it} loss {run_loss / n:.4f} epe {run_epe / n:.3f} ce {run_ce / n:.3f} elapsed_s {time.time() - t0:.0f}"
+            line = f"iter {it} loss {run_loss / n:.4f} epe {run_epe / n:.3f} ce {run_ce / n:.3f} corr_ce {run_corr / n:.3f} elapsed_s {time.time() - t0:.0f}"
             print(line, flush=True)
             log.write(line + "\n")
             log.flush()
-            run_loss, run_epe, run_ce, n = 0.0, 0.0, 0.0, 0
+            run_loss, run_epe, run_ce, run_corr, n = 0.0, 0.0, 0.0, 0.0, 0
         if it % a.ckpt_every == 0:
             save(it)
     save(it)
