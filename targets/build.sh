@@ -5,7 +5,8 @@
 #
 # BOARD: jetson-orin | pi5 | pi4 | armv7 | x86_64 (see targets/README.md). `full` loads ONNX
 # and NNEF bundles, `drone` NNEF only (no protobuf). PROFILE: release (default, LTO) or ci
-# (release without LTO: what CI uses, much faster to build). Prints the binary's path last.
+# (release without LTO: what CI uses, much faster to build) or drone (release, stripped,
+# panic=abort, size-optimised outside the numeric crates). Prints the binary's path last.
 # Needs the cross toolchains: targets/setup.sh installs them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
