@@ -46,9 +46,10 @@ METHODS = [
     ("igev-kitti15", ["--preset", "igev-kitti15"]),
     ("paper", ["--preset", "paper"]),
     ("no-iteration", ["--preset", "no-iteration"]),
-    *[(f"{s} steps", ["--steps", str(s)]) for s in (1, 2, 4, 5, 10)],
-    ("without renewal", ["--no-renewal"]),
-    ("without integration", ["--no-integration"]),
+    # The ablations vary the paper's main schedule (acvnet-sceneflow), whatever the default.
+    *[(f"{s} steps", ["--preset", "acvnet-sceneflow", "--steps", str(s)]) for s in (1, 2, 4, 5, 10)],
+    ("acvnet-sceneflow without renewal", ["--preset", "acvnet-sceneflow", "--no-renewal"]),
+    ("acvnet-sceneflow without integration", ["--preset", "acvnet-sceneflow", "--no-integration"]),
 ]
 STEP_METHODS = ["1 steps", "2 steps", "4 steps", "5 steps", "10 steps"]
 KEYS = ["epe", "bad1", "bad2", "bad3", "d1"]
@@ -170,11 +171,11 @@ def accuracy(a, params: dict) -> dict:
         rows = {}
         for label, args in METHODS:
             rows[label] = dv_eval(a.dv, fmt, folder, args, a.limit)
-            print(f"  {label:<20} EPE {rows[label]['epe']:.2f}  bad-3 {100 * rows[label]['bad3']:.1f} %  {rows[label]['ms']:.0f} ms", flush=True)
+            print(f"  {label:<36} EPE {rows[label]['epe']:.2f}  bad-3 {100 * rows[label]['bad3']:.1f} %  {rows[label]['ms']:.0f} ms", flush=True)
         s = sgbm_eval(fmt, folder, params, a.limit)
         if s:
             rows["OpenCV SGBM (filled)"] = s
-            print(f"  {'OpenCV SGBM':<20} EPE {s['epe']:.2f}  bad-3 {100 * s['bad3']:.1f} %  {s['ms']:.0f} ms", flush=True)
+            print(f"  {'OpenCV SGBM':<36} EPE {s['epe']:.2f}  bad-3 {100 * s['bad3']:.1f} %  {s['ms']:.0f} ms", flush=True)
         results[f"{fmt}:{folder}"] = rows
     return results
 

@@ -122,10 +122,15 @@ impl ModelArgs {
 
     /// The method these options name, with the bundle's default preset as fallback.
     pub fn method(&self, bundle: &Bundle) -> Result<Method> {
-        let name = self
-            .preset
-            .clone()
-            .unwrap_or_else(|| bundle.default_preset().name().to_string());
+        // `--steps N` alone is the paper's step ablation of the acvnet-sceneflow schedule,
+        // whatever the bundle's default preset is.
+        let name = self.preset.clone().unwrap_or_else(|| {
+            if self.steps.is_some() {
+                Preset::AcvnetSceneflow.name().to_string()
+            } else {
+                bundle.default_preset().name().to_string()
+            }
+        });
         let mut m = Method::preset(&name)?;
         if let Some(s) = self.steps {
             if !matches!(&m, Method::Sampler(n, _) if n == Preset::AcvnetSceneflow.name()) {

@@ -114,7 +114,13 @@ fn bad_bundles_are_named_errors() {
         }),
         (
             "preset",
-            with_toml(|t| t.replace("default_preset = \"acvnet-sceneflow\"", "default_preset = \"fast\"")),
+            with_toml(|t| {
+                let line = t
+                    .lines()
+                    .find(|l| l.starts_with("default_preset = "))
+                    .expect("default_preset");
+                t.replace(line, "default_preset = \"fast\"")
+            }),
             |e| matches!(e, Error::Inconsistent(_)),
         ),
         (

@@ -46,6 +46,11 @@ fn rgb(p: &Path) -> (usize, usize, Vec<u8>) {
     (im.width() as usize, im.height() as usize, im.into_raw())
 }
 
+/// The shipped bundle's default sampler preset (what `dv` runs without `--preset`).
+fn default_preset() -> Preset {
+    Bundle::load(bundle_dir()).expect("bundle").default_preset()
+}
+
 /// `dv-tract` run directly on a pair (the reference the binary must equal).
 fn direct(left: &Path, right: &Path, preset: Option<Preset>, seed: u64) -> Vec<f32> {
     let bundle = Bundle::load(bundle_dir()).expect("bundle");
@@ -114,7 +119,7 @@ fn infer_pfm_equals_dv_tract_bit_for_bit_and_png_is_kitti() {
     ]);
     ok(&["infer", s(&l), s(&r), "-o", s(&png)]);
     let (w, h, d) = read_pfm(&pfm);
-    let want = direct(&l, &r, Some(Preset::AcvnetSceneflow), 0);
+    let want = direct(&l, &r, Some(default_preset()), 0);
     assert_eq!((w, h), (160, 64));
     assert_eq!(
         d, want,
@@ -142,7 +147,8 @@ fn save_steps_writes_every_step_and_its_filter_entropy() {
     let steps = t.path().join("steps");
     // Without integration the frame's answer is the last step's, so the two files must agree.
     let args = ["infer", s(&l), s(&r), "-o", s(&out), "--save-steps", s(&steps)];
-    ok(&[&args[..], &["--probe", "40,30", "--no-integration"]].concat());
+    let acv = ["--preset", "acvnet-sceneflow"];
+    ok(&[&args[..], &acv, &["--probe", "40,30", "--no-integration"]].concat());
     let (w, h, last) = read_pfm(&steps.join("step_4_disparity.pfm"));
     assert_eq!((w, h), (160, 64));
     assert_eq!(read_pfm(&out).2, last);
@@ -181,6 +187,18 @@ fn save_steps_writes_every_step_and_its_filter_entropy() {
         let u = read_pfm(&steps.join(format!("step_{}_uncertainty.pfm", x["index"]))).2;
         assert!((x["probe_uncertainty"].as_f64().unwrap() - f64::from(u[30 * 160 + 40])).abs() < 1e-5);
     }
+    // `--steps N` alone: the acvnet-sceneflow schedule with N steps, whatever the default preset.
+    let two = t.path().join("two");
+    ok(&[&args[..5], &["--save-steps", s(&two), "--steps", "2"]].concat());
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(two.join("steps.json")).unwrap()).unwrap();
+    let ts: Vec<i64> = doc["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x["t"].as_i64().unwrap())
+        .collect();
+    assert_eq!(ts, [999, 499]); // DESIGN §1.1, S = 2
 }
 
 #[test]
@@ -270,11 +288,12 @@ fn eval_json_equals_dv_tract_and_compare_runs_three_methods() {
         s(&maps),
     ]);
     let text = String::from_utf8_lossy(&o.stdout);
-    for m in ["== base", "== no-iteration", "== acvnet-sceneflow", "mean of 1"] {
+    let preset = default_preset().name();
+    for m in ["== base", "== no-iteration", &format!("== {preset}"), "mean of 1"] {
         assert!(text.contains(m), "{m} missing:\n{text}");
     }
     assert!(maps.join("0000_base.png").is_file());
-    assert!(maps.join("0000_acvnet-sceneflow.png").is_file());
+    assert!(maps.join(format!("0000_{preset}.png")).is_file());
 }
 
 #[test]
@@ -325,7 +344,7 @@ fn model_info_check_convert_and_nnef_inference() {
     ok(&["model", "convert", s(&bundle_dir()), s(&tgz), "--size", "160x64,64x64"]);
     // The NNEF graphs give the ONNX result bit for bit (tract plans the same ops either way).
     let (l, r, _) = frame(0);
-    let want = direct(&l, &r, Some(Preset::AcvnetSceneflow), 0);
+    let want = direct(&l, &r, Some(default_preset()), 0);
     for m in [&nnef, &tgz] {
         let out = t.path().join("n.pfm");
         ok(&["infer", s(&l), s(&r), "-o", s(&out), "--model", s(m)]);
@@ -374,7 +393,7 @@ fn bench_reports_every_stage() {
         for k in ["encoder_ms", "volume_ms", "base_ms", "pass_ms", "frame_ms"] {
             assert!(r[k].as_f64().unwrap() > 0.0, "{k} in {r}");
         }
-        assert_eq!(r["passes"], 5);
+        assert_eq!(r["passes"], default_preset().config().steps);
         assert!(r["peak_rss_mb"].as_f64().unwrap() > 1.0);
     }
 }
