@@ -166,6 +166,13 @@ def main() -> None:
     t0 = time.time()
     run_loss, run_epe, run_ce, run_corr, n = 0.0, 0.0, 0.0, 0.0, 0
 
+    def emit(text: str) -> None:
+        """One log line, to stdout and the stage's log file."""
+        line = f"{text} elapsed_s {time.time() - t0:.0f}"
+        print(line, flush=True)
+        log.write(line + "\n")
+        log.flush()
+
     def save(it: int) -> None:
         state = {"iter": it, "encoder": enc.state_dict(), "opt": opt.state_dict()}
         if a.stage == "base":
@@ -202,10 +209,7 @@ def main() -> None:
             run_loss += float(loss.detach())
             n += 1
             if it % a.log_every == 0:
-                line = f"iter {it} corr_ce {run_corr / n:.3f} wta_bad3 {run_epe / n:.3f} elapsed_s {time.time() - t0:.0f}"
-                print(line, flush=True)
-                log.write(line + "\n")
-                log.flush()
+                emit(f"iter {it} corr_ce {run_corr / n:.3f} wta_bad3 {run_epe / n:.3f}")
                 run_loss, run_epe, run_ce, run_corr, n = 0.0, 0.0, 0.0, 0.0, 0
             if it % a.ckpt_every == 0:
                 save(it)
@@ -249,10 +253,7 @@ def main() -> None:
         run_corr += float(corr_ce.detach()) if corr_ce is not None else 0.0
         n += 1
         if it % a.log_every == 0:
-            line = f"iter {it} loss {run_loss / n:.4f} epe {run_epe / n:.3f} ce {run_ce / n:.3f} corr_ce {run_corr / n:.3f} elapsed_s {time.time() - t0:.0f}"
-            print(line, flush=True)
-            log.write(line + "\n")
-            log.flush()
+            emit(f"iter {it} loss {run_loss / n:.4f} epe {run_epe / n:.3f} ce {run_ce / n:.3f} corr_ce {run_corr / n:.3f}")
             run_loss, run_epe, run_ce, run_corr, n = 0.0, 0.0, 0.0, 0.0, 0
         if it % a.ckpt_every == 0:
             save(it)
