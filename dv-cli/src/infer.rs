@@ -98,32 +98,31 @@ struct StepFiles {
 }
 
 impl StepFiles {
+    fn disparity(&self, k: usize) -> PathBuf {
+        self.dir.join(format!("step_{k}_disparity.pfm"))
+    }
+
+    fn uncertainty(&self, k: usize) -> PathBuf {
+        self.dir.join(format!("step_{k}_uncertainty.pfm"))
+    }
+
+    fn json(&self) -> PathBuf {
+        self.dir.join("steps.json")
+    }
+
     fn paths(&self) -> Vec<PathBuf> {
         let mut v: Vec<PathBuf> = (0..self.steps)
-            .flat_map(|k| {
-                [
-                    self.dir.join(format!("step_{k}_disparity.pfm")),
-                    self.dir.join(format!("step_{k}_uncertainty.pfm")),
-                ]
-            })
+            .flat_map(|k| [self.disparity(k), self.uncertainty(k)])
             .collect();
-        v.push(self.dir.join("steps.json"));
+        v.push(self.json());
         v
     }
 
-    fn stage(&self, out: &mut Outputs, o: &dv_tract::Output) -> Result<()> {
+    /// Stages every step's files; takes the steps (they are not needed afterwards).
+    fn stage(&self, out: &mut Outputs, o: &mut dv_tract::Output) -> Result<()> {
         let (x, y) = self.probe;
-        let paths = self.paths();
         let mut records = Vec::new();
-        for (k, st) in o.steps.iter().enumerate() {
-            out.stage(
-                &paths[2 * k],
-                &io::pfm_bytes(&Map::new(o.width, o.height, st.disparity.clone())),
-            )?;
-            out.stage(
-                &paths[2 * k + 1],
-                &io::pfm_bytes(&Map::new(o.width, o.height, st.uncertainty.clone())),
-            )?;
+        for (k, st) in std::mem::take(&mut o.steps).into_iter().enumerate() {
             // The probe's 1/4-resolution cell (the filter lives on the padded grid).
             let cell = (y / 4).min(st.grid.0 - 1) * st.grid.1 + (x / 4).min(st.grid.1 - 1);
             let cells = st.grid.0 * st.grid.1;
@@ -138,6 +137,9 @@ impl StepFiles {
                 "probe_disparity": st.disparity[y * o.width + x],
                 "probe_uncertainty": st.uncertainty[y * o.width + x],
             }));
+            let (d, u) = (st.disparity, st.uncertainty);
+            out.stage(&self.disparity(k), &io::pfm_bytes(&Map::new(o.width, o.height, d)))?;
+            out.stage(&self.uncertainty(k), &io::pfm_bytes(&Map::new(o.width, o.height, u)))?;
         }
         let doc = serde_json::json!({
             "width": o.width,
@@ -146,10 +148,7 @@ impl StepFiles {
             "entropy_unit": "nats",
             "steps": records,
         });
-        out.stage(
-            paths.last().expect("steps.json"),
-            serde_json::to_string_pretty(&doc)?.as_bytes(),
-        )
+        out.stage(&self.json(), serde_json::to_string_pretty(&doc)?.as_bytes())
     }
 }
 
@@ -213,9 +212,9 @@ pub fn infer(a: InferArgs) -> Result<ExitCode> {
         check_png(c)?;
     }
     let mut p = a.model.pipeline(bundle, step_files.is_some())?;
-    let o = run::frame(&mut p, &left, &right, &method, a.model.seed)?;
+    let mut o = run::frame(&mut p, &left, &right, &method, a.model.seed)?;
     if let Some(sf) = &step_files {
-        sf.stage(&mut out, &o)?;
+        sf.stage(&mut out, &mut o)?;
     }
     let disp = Map::new(o.width, o.height, o.disparity);
     out.stage(&a.output, &io::disparity_bytes(&a.output, &disp)?)?;
