@@ -11,12 +11,14 @@ random input and prints the max abs difference against PyTorch.
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import os
 
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from . import net
 from .pipeline import Model
@@ -35,12 +37,59 @@ class EncoderGraph(nn.Module):
         return self.enc(left, right)
 
 
+class PhaseDeconv3d(nn.Module):
+    """``ConvTranspose3d(k=3, s=2, p=1, output_padding=1)`` + eval BatchNorm, as 8 small convs.
+
+    The same function, written so tract never builds the transposed conv's column buffer
+    (27·C_out rows per input voxel) or its bias broadcast to the output shape — together
+    ~190 MB at 640x480. Output voxel o = 2i + k − 1 on each axis, so even outputs take tap
+    k=1 at i=o/2 and odd outputs taps k=2 at i and k=0 at i+1: each of the 8 parity phases
+    is a plain conv with a 1- or 2-wide kernel (the exact 27 taps, no zero taps), and the
+    phases are interleaved by a reshape/transpose. BatchNorm is folded into the phase convs."""
+
+    def __init__(self, up: nn.Sequential):
+        super().__init__()
+        deconv, bn = up[0], up[1]
+        assert deconv.kernel_size == (3, 3, 3) and deconv.stride == (2, 2, 2)
+        assert deconv.padding == (1, 1, 1) and deconv.output_padding == (1, 1, 1) and deconv.bias is None
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        shift = bn.bias - bn.running_mean * scale
+        w = deconv.weight.detach() * scale.detach()[None, :, None, None, None]  # [cin, cout, 3,3,3]
+        taps = ([1], [2, 0])  # kernel index per conv offset, even then odd phase
+        self.phases = nn.ModuleList()
+        self.pads = []
+        for pd in (0, 1):
+            for ph in (0, 1):
+                for pw in (0, 1):
+                    k = w[:, :, taps[pd]][:, :, :, taps[ph]][:, :, :, :, taps[pw]]
+                    conv = nn.Conv3d(w.shape[0], w.shape[1], tuple(k.shape[2:]), bias=True)
+                    conv.weight.data = k.transpose(0, 1).contiguous()
+                    conv.bias.data = shift.detach().clone()
+                    self.phases.append(conv)
+                    self.pads.append((0, pw, 0, ph, 0, pd))  # odd phases read one voxel past the end
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, _, d, h, w = x.shape
+        outs = [conv(F.pad(x, pad)) for conv, pad in zip(self.phases, self.pads)]
+        y = torch.stack(outs, -1)  # [B, C, D, H, W, 8], phase index = 4·pd + 2·ph + pw
+        c = y.shape[1]
+        y = y.reshape(b, c, d, h, w, 2, 2, 2).permute(0, 1, 2, 5, 3, 6, 4, 7)
+        return y.reshape(b, c, 2 * d, 2 * h, 2 * w)
+
+
+def lower_for_tract(agg: net.Aggregator) -> net.Aggregator:
+    """A copy of ``agg`` with every upsampling deconv written as :class:`PhaseDeconv3d`."""
+    low = copy.deepcopy(agg).eval()
+    low.up1, low.up2 = PhaseDeconv3d(agg.up1), PhaseDeconv3d(agg.up2)
+    return low
+
+
 class AggregatorGraph(nn.Module):
-    """volume (, filter) -> cost [1,1,L,h,w]."""
+    """volume (, filter) -> cost [1,1,L,h,w], deconvs lowered (:func:`lower_for_tract`)."""
 
     def __init__(self, agg: net.Aggregator, filtered: bool):
         super().__init__()
-        self.agg, self.filtered = agg, filtered
+        self.agg, self.filtered = lower_for_tract(agg), filtered
 
     def forward(self, volume, filt=None):
         return self.agg.cost5d(volume, filt if self.filtered else None)
