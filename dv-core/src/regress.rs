@@ -10,9 +10,12 @@
 //! is known from the `L` levels alone and is subtracted before any `exp`: no term overflows,
 //! and the largest is exactly 1, so the sum never vanishes.
 //!
-//! Speed: every per-pixel loop is branch-free over contiguous arrays (`L` interpolated levels,
-//! `4L` exponentials, four-lane partial sums), so it vectorises with whatever SIMD the target
-//! has (SSE2 on any x86-64, NEON on aarch64). The strided reads of the `[L][h][w]` cost happen
+//! Speed: each segment's four exponentials are a geometric run, so a pixel costs `2L` `exp`s,
+//! not `4L` (see `pixel`); every per-pixel loop is branch-free over contiguous arrays with
+//! four-lane partial sums and maxima, so it vectorises with whatever SIMD the target has (SSE2
+//! on any x86-64, NEON on aarch64). criterion `regress` at 640×480: 228 → 99 ms against the
+//! previous one-`exp`-per-term form, same quiet machine (`cargo bench -p dv-core --bench
+//! kernels -- regress`). The strided reads of the `[L][h][w]` cost happen
 //! once per cell and output row (the vertical interpolation of a tile of cells), not once per
 //! pixel.
 
@@ -49,8 +52,10 @@ fn exp_nonpositive(x: f32) -> f32 {
     // Two-part ln 2 (Cody–Waite) keeps r exact enough at large |n|.
     let r = (xc - n * 0.693_145_75) - n * 1.428_606_8e-6;
     let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    // n ∈ [−126, 0] here, so n + 127 is a normal exponent.
-    let bits = ((n as i32 + 127) as u32) << 23;
+    // n ∈ [−126, 0] here, so n + 127 is a normal exponent. It is read off the mantissa of
+    // n + 127 + 2²³ (an integer there) and shifted into the exponent field: integer ops only,
+    // where `as i32` would be a saturating scalar conversion that stops the loop vectorising.
+    let bits = (n + (127.0 + 8_388_608.0)).to_bits() << 23;
     let v = p * f32::from_bits(bits);
     if x < -87.0 {
         0.0
@@ -59,78 +64,135 @@ fn exp_nonpositive(x: f32) -> f32 {
     }
 }
 
-/// Upsampled position `D` of every exponential, `[k][j]` for `D = 4k + j`, as f64.
-fn positions<const L: usize>() -> [[f64; 4]; L] {
-    let mut pos = [[0.0f64; 4]; L];
-    for (k, q) in pos.iter_mut().enumerate() {
-        for (j, v) in q.iter_mut().enumerate() {
-            *v = (4 * k + j) as f64;
+/// Per-pixel scratch, structure-of-arrays over the `L − 1` segments between adjacent levels
+/// (slot `L − 1` of `args` holds the two clamped ends instead).
+struct Scratch<const L: usize> {
+    /// `[0]`: each segment's largest exponent argument, `[1]`: `−|Δ|/4`; then their `exp`s.
+    args: [[f32; L]; 2],
+    /// 1 where the segment rises (`Δ ≥ 0`, largest term last), else 0.
+    up: [f32; L],
+    /// Segment mass `Σ_j w_j` and local first moment `Σ_j j·w_j`.
+    mass: [f32; L],
+    moment: [f32; L],
+    /// Position of each segment's first term, `4k + 2`.
+    start: [f64; L],
+}
+
+impl<const L: usize> Scratch<L> {
+    fn new() -> Self {
+        let mut start = [0.0f64; L];
+        for (k, v) in start.iter_mut().enumerate() {
+            *v = (4 * k + 2) as f64;
+        }
+        Scratch {
+            args: [[0.0; L]; 2],
+            up: [0.0; L],
+            mass: [0.0; L],
+            moment: [0.0; L],
+            start,
         }
     }
-    pos
+}
+
+/// `f(0) ⊕ … ⊕ f(n−1)` folded in four lanes from `init` (independent chains, so it
+/// pipelines and vectorises; one running value would be one long dependency chain).
+#[inline(always)]
+fn fold4(n: usize, init: f64, mut f: impl FnMut(usize) -> f64, op: impl Fn(f64, f64) -> f64) -> f64 {
+    let mut acc = [init; 4];
+    let mut k = 0;
+    while k + 4 <= n {
+        for (i, a) in acc.iter_mut().enumerate() {
+            *a = op(*a, f(k + i));
+        }
+        k += 4;
+    }
+    for (i, kk) in (k..n).enumerate() {
+        acc[i] = op(acc[i], f(kk));
+    }
+    op(op(acc[0], acc[1]), op(acc[2], acc[3]))
+}
+
+/// Sum of `f(k)` over `k < n` in four f64 lanes.
+#[inline(always)]
+fn sum4(n: usize, f: impl FnMut(usize) -> f64) -> f64 {
+    fold4(n, 0.0, f, |a, b| a + b)
 }
 
 /// Disparity and uncertainty of one pixel from its `L` interpolated logits.
 ///
-/// `exps` is scratch for the `4L` exponentials, laid out `[k][j]` for `D = 4k + j`; `pos` holds
-/// each `D` (see [`positions`]).
+/// Segment `k` holds the upsampled logits `a + (2j+1)/8·Δ` (`j = 0..4`, at `D = 4k + 2 + j`),
+/// so its exponentials are a geometric run: the largest `E` times `R^i` with `R = e^{−|Δ|/4}`,
+/// `i` the distance from the largest term. That takes two `exp`s per segment, not four, and the
+/// segment's mass and moment follow in closed form. The uncertainty `Σ w·|D − d|` is
+/// `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is zero): whole segments below `d` in
+/// closed form, one straddling segment term by term.
 #[inline]
-fn pixel<const L: usize>(c: &[f64; L], exps: &mut [[f32; 4]; L], pos: &[[f64; 4]; L]) -> (f32, f32) {
-    // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger side.
-    let mut m = c[0].max(c[L - 1]);
-    for k in 0..L - 1 {
-        let (a, b) = (c[k], c[k + 1]);
-        m = m.max(0.875 * a.max(b) + 0.125 * a.min(b));
-    }
-    // Arguments relative to the max are formed in f64 and are ≤ 0 (up to rounding), so each
-    // f32 `exp` is accurate to an ulp or two.
-    // The arguments first, then one contiguous loop of `exp`s: the loop vectoriser's shape.
-    let flat = exps.as_flattened_mut();
-    let (c0, cl) = ((c[0] - m) as f32, (c[L - 1] - m) as f32);
-    for k in 0..L - 1 {
+fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>) -> (f32, f32) {
+    let n = L - 1; // segments
+                   // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger side.
+    let max = |a: f64, b: f64| if b > a { b } else { a };
+    let m = fold4(
+        n,
+        c[0].max(c[L - 1]),
+        |k| 0.875 * c[k].max(c[k + 1]) + 0.125 * c[k].min(c[k + 1]),
+        max,
+    );
+    // Arguments relative to the max, formed in f64, are ≤ 0 (up to rounding): each f32 `exp`
+    // is accurate to an ulp or two. All arguments first, then one contiguous `exp` loop.
+    for k in 0..n {
         let (a, delta) = (c[k] - m, c[k + 1] - c[k]);
-        // z_j = a + (2j+1)/8·Δ for j = 0..4, at D = 4k + 2 + j.
-        flat[4 * k + 2] = (a + 0.125 * delta) as f32;
-        flat[4 * k + 3] = (a + 0.375 * delta) as f32;
-        flat[4 * k + 4] = (a + 0.625 * delta) as f32;
-        flat[4 * k + 5] = (a + 0.875 * delta) as f32;
+        let up = delta >= 0.0;
+        s.args[0][k] = (a + 0.125 * delta + if up { 0.75 * delta } else { 0.0 }) as f32;
+        s.args[1][k] = (-0.25 * delta.abs()) as f32;
+        s.up[k] = if up { 1.0 } else { 0.0 };
     }
-    flat[0] = c0;
-    flat[1] = c0;
-    flat[4 * L - 2] = cl;
-    flat[4 * L - 1] = cl;
-    for v in flat.iter_mut() {
+    s.args[0][n] = (c[0] - m) as f32; // D = 0, 1
+    s.args[1][n] = (c[L - 1] - m) as f32; // D = 4L − 2, 4L − 1
+    for v in s.args.as_flattened_mut() {
         *v = exp_nonpositive(*v);
+    }
+    let (e_first, e_last) = (s.args[0][n] as f64, s.args[1][n] as f64);
+    for k in 0..n {
+        let (e, r) = (s.args[0][k], s.args[1][k]);
+        let (t1, t2) = (e * r, e * r * r);
+        let t3 = t2 * r;
+        let mass = (e + t1) + (t2 + t3);
+        let by_distance = t1 + 2.0 * t2 + 3.0 * t3; // Σ i·t_i, i = distance from the largest
+                                                    // Falling: the largest is at j = 0, so Σ j·w_j = by_distance; rising: 3·mass − that.
+        s.mass[k] = mass;
+        s.moment[k] = by_distance + s.up[k] * (3.0 * mass - 2.0 * by_distance);
     }
 
     // Moments about the strongest level's position (bin k sits at 4k + 1.5): the large terms
     // then carry small offsets, so summation error does not scale with the disparity.
-    // The sums are f64 (a broad distribution spreads its mass over all 4L terms; f32 would
-    // drift by ~1e-4 px in the uncertainty), in four lanes so they vectorise.
-    let mut kmax = 0;
-    for (k, &v) in c.iter().enumerate() {
-        if v > c[kmax] {
-            kmax = k;
-        }
-    }
+    let cmax = fold4(L, f64::NEG_INFINITY, |k| c[k], max);
+    let kmax = c.iter().position(|&v| v == cmax).unwrap_or(0);
     let origin = 4.0 * kmax as f64 + 1.5;
-    let (mut s, mut s1) = ([0.0f64; 4], [0.0f64; 4]);
-    for (q, p) in exps.iter().zip(pos) {
-        for i in 0..4 {
-            let e = q[i] as f64;
-            s[i] += e;
-            s1[i] += e * (p[i] - origin);
+    let last = (4 * L - 2) as f64;
+    let total = 2.0 * (e_first + e_last) + sum4(n, |k| s.mass[k] as f64);
+    let first = e_first * (1.0 - 2.0 * origin)
+        + e_last * (2.0 * (last - origin) + 1.0)
+        + sum4(n, |k| s.mass[k] as f64 * (s.start[k] - origin) + s.moment[k] as f64);
+    let d = origin + first / total;
+
+    // Σ_{D<d} w·(d − D): the ends, whole segments (last term at start + 3 ≤ d), then the one
+    // segment with start < d < start + 3.
+    let below = |p: f64| (d - p).max(0.0);
+    let mut half = e_first * (below(0.0) + below(1.0)) + e_last * (below(last) + below(last + 1.0));
+    half += sum4(n, |k| {
+        let whole = if s.start[k] + 3.0 <= d { 1.0 } else { 0.0 };
+        whole * (s.mass[k] as f64 * (d - s.start[k]) - s.moment[k] as f64)
+    });
+    let k = if d > 2.0 { ((d - 2.0) / 4.0) as usize } else { n }; // truncation = floor here
+    if k < n && d < s.start[k] + 3.0 {
+        let (e, r) = (s.args[0][k], s.args[1][k]);
+        let t = [e, e * r, e * r * r, e * r * r * r];
+        for j in 0..4 {
+            let w = if s.up[k] > 0.0 { t[3 - j] } else { t[j] };
+            half += w as f64 * below(s.start[k] + j as f64);
         }
     }
-    let total = (s[0] + s[1]) + (s[2] + s[3]);
-    let d = origin + ((s1[0] + s1[1]) + (s1[2] + s1[3])) / total;
-    let mut su = [0.0f64; 4];
-    for (q, p) in exps.iter().zip(pos) {
-        for i in 0..4 {
-            su[i] += q[i] as f64 * (p[i] - d).abs();
-        }
-    }
-    (d as f32, (((su[0] + su[1]) + (su[2] + su[3])) / total) as f32)
+    (d as f32, (2.0 * half / total) as f32)
 }
 
 /// Cells whose vertical interpolation is gathered at once (a stack tile of `TILE × L` f64).
@@ -152,11 +214,10 @@ pub fn regress<const L: usize>(
     check_len("disparity", disparity.len(), grid.pixels())?;
     check_len("uncertainty", uncertainty.len(), grid.pixels())?;
     let (h, w, width) = (grid.h(), grid.w(), grid.width());
-    let pos = positions::<L>();
     // The column is interpolated in f64: with two near-equal modes far apart the disparity
     // moves ~30 px per unit of logit difference, so f32 interpolation error would show.
     let mut col = [0.0f64; L];
-    let mut exps = [[0.0f32; 4]; L];
+    let mut scratch = Scratch::<L>::new();
     // `rows[i]` = the vertical interpolation of cell `x_start + i` for this output row.
     let mut rows = [[0.0f64; L]; TILE];
     for oy in 0..grid.height() {
@@ -181,7 +242,7 @@ pub fn regress<const L: usize>(
             for ((v, &p), &q) in col.iter_mut().zip(a).zip(b) {
                 *v = p + fx * (q - p);
             }
-            let (d, u) = pixel(&col, &mut exps, &pos);
+            let (d, u) = pixel(&col, &mut scratch);
             disparity[oy * width + ox] = d;
             uncertainty[oy * width + ox] = u;
         }
