@@ -81,7 +81,7 @@ fn main() -> TractResult<()> {
     let peak = rows.iter().map(|r| r.0).max().unwrap_or(0);
     println!("peak during the run: {:.1} MB live heap", mb(peak));
     println!("{:>9} {:>9}  node (op), by peak", "peak MB", "after MB");
-    rows.sort_by(|a, b| b.0.cmp(&a.0));
+    rows.sort_by_key(|r| std::cmp::Reverse(r.0));
     for (p, after, name) in rows.iter().take(top) {
         println!("{:>9.1} {:>9.1}  {name}", mb(*p), mb(*after));
     }
