@@ -206,21 +206,37 @@ pub fn regress<const L: usize>(
     disparity: &mut [f32],
     uncertainty: &mut [f32],
 ) -> Result<(), Error> {
+    regress_rows::<L>(cost, grid, 0..grid.height(), disparity, uncertainty)
+}
+
+/// [`regress`] for the output rows `out_rows` only: `disparity` and `uncertainty` hold exactly
+/// those rows (`rows.len() × 4w`). Every pixel is computed on its own, so a frame split into
+/// row bands (one per thread) gives bit-identical results.
+pub fn regress_rows<const L: usize>(
+    cost: &[f32],
+    grid: Grid,
+    out_rows: core::ops::Range<usize>,
+    disparity: &mut [f32],
+    uncertainty: &mut [f32],
+) -> Result<(), Error> {
     if L < 2 {
         return Err(Error::Dimensions("regression needs at least 2 levels"));
     }
+    if out_rows.start > out_rows.end || out_rows.end > grid.height() {
+        return Err(Error::Dimensions("regression rows outside the image"));
+    }
     let cells = grid.cells();
-    check_len("cost", cost.len(), L * cells)?;
-    check_len("disparity", disparity.len(), grid.pixels())?;
-    check_len("uncertainty", uncertainty.len(), grid.pixels())?;
     let (h, w, width) = (grid.h(), grid.w(), grid.width());
+    check_len("cost", cost.len(), L * cells)?;
+    check_len("disparity", disparity.len(), out_rows.len() * width)?;
+    check_len("uncertainty", uncertainty.len(), out_rows.len() * width)?;
     // The column is interpolated in f64: with two near-equal modes far apart the disparity
     // moves ~30 px per unit of logit difference, so f32 interpolation error would show.
     let mut col = [0.0f64; L];
     let mut scratch = Scratch::<L>::new();
     // `rows[i]` = the vertical interpolation of cell `x_start + i` for this output row.
     let mut rows = [[0.0f64; L]; TILE];
-    for oy in 0..grid.height() {
+    for (row, oy) in out_rows.enumerate() {
         let (y0, y1, fy) = taps(oy, h);
         let fy = fy as f64;
         let mut x_start = usize::MAX; // first cell held in `rows`
@@ -243,8 +259,8 @@ pub fn regress<const L: usize>(
                 *v = p + fx * (q - p);
             }
             let (d, u) = pixel(&col, &mut scratch);
-            disparity[oy * width + ox] = d;
-            uncertainty[oy * width + ox] = u;
+            disparity[row * width + ox] = d;
+            uncertainty[row * width + ox] = u;
         }
     }
     Ok(())

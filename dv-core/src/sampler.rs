@@ -7,6 +7,7 @@ use crate::config::{Config, EpsFrom, Start};
 use crate::ddim::{EpsCoef, StepCoef};
 use crate::error::{Error, SampleError};
 use crate::filter::TimeBias;
+use crate::grid::Grid;
 use crate::noise::NoiseSource;
 use crate::renewal::{self, Value};
 use crate::schedule::{DdimStep, Schedule, MAX_STEPS};
@@ -25,6 +26,18 @@ pub trait Aggregator {
     /// The DiffuVolume network's cost on `V ⊙ W`; `filter` is `W`, `[L][h][w]`, broadcast over
     /// channels. An implementation may form the product itself or hand both to its graph.
     fn filtered(&mut self, volume: &VolumeView<'_>, filter: &[f32], cost: &mut [f32]) -> Result<(), Self::Error>;
+    /// The fused regression of a cost into full-resolution disparity and uncertainty
+    /// (DESIGN §3), run after every pass. The default is [`regress::regress`] on the calling
+    /// thread; an implementation with threads can split the rows ([`regress::regress_rows`]).
+    fn regress<const L: usize>(
+        &mut self,
+        cost: &[f32],
+        grid: Grid,
+        disparity: &mut [f32],
+        uncertainty: &mut [f32],
+    ) -> Result<(), Error> {
+        regress::regress::<L>(cost, grid, disparity, uncertainty)
+    }
 }
 
 /// What the observer sees after each step's regression.
@@ -110,7 +123,7 @@ impl<'b, const L: usize> Sampler<'b, L> {
         if has_base {
             agg.base(volume, ws.cost).map_err(SampleError::Aggregator)?;
             finite("base cost", ws.cost)?;
-            regress::regress::<L>(ws.cost, grid, ws.base, ws.uncertainty)?;
+            agg.regress::<L>(ws.cost, grid, ws.base, ws.uncertainty)?;
             twohot::reduce(ws.base, grid, regress::maxdisp(L), ws.reduced_base)?;
             integrate::accumulate(ws.output, ws.base, cfg.weights[0], true)?;
         }
@@ -128,7 +141,7 @@ impl<'b, const L: usize> Sampler<'b, L> {
             agg.filtered(volume, ws.filter, ws.cost)
                 .map_err(SampleError::Aggregator)?;
             finite("filtered cost", ws.cost)?;
-            regress::regress::<L>(ws.cost, grid, ws.step_disparity, ws.uncertainty)?;
+            agg.regress::<L>(ws.cost, grid, ws.step_disparity, ws.uncertainty)?;
             if let Some(r) = &cfg.renewal {
                 renewal::update_reliable(ws.step_disparity, ws.base, ws.uncertainty, grid, r, ws.reliable)?;
             }

@@ -103,3 +103,27 @@ fn extreme_logits_stay_finite_and_exact() {
     regress::regress::<L>(&flat, grid, &mut d, &mut u).unwrap();
     assert!(d.iter().all(|&v| (v - 95.5).abs() < 1e-4));
 }
+
+/// Row bands (how `dv-tract` splits the regression across threads) give the whole frame's
+/// result bit for bit, and bands outside the image are refused.
+#[test]
+fn row_bands_are_bit_identical() {
+    let (h, w) = (5, 3);
+    let grid = Grid::new(h, w).unwrap();
+    let mut rng = dv_core::Pcg32::new(7);
+    let cost: Vec<f32> = (0..L * h * w).map(|_| 6.0 * (2.0 * rng.uniform() - 1.0)).collect();
+    let (mut d, mut u) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
+    regress::regress::<L>(&cost, grid, &mut d, &mut u).unwrap();
+    let width = grid.width();
+    let (mut bd, mut bu) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
+    for rows in [0..7, 7..8, 8..20] {
+        let span = rows.start * width..rows.end * width;
+        regress::regress_rows::<L>(&cost, grid, rows, &mut bd[span.clone()], &mut bu[span]).unwrap();
+    }
+    assert!(d.iter().zip(&bd).all(|(a, b)| a.to_bits() == b.to_bits()));
+    assert!(u.iter().zip(&bu).all(|(a, b)| a.to_bits() == b.to_bits()));
+    let mut one = vec![0.0; width];
+    let mut two = vec![0.0; width];
+    assert!(regress::regress_rows::<L>(&cost, grid, 20..21, &mut one, &mut two).is_err());
+    assert!(regress::regress_rows::<L>(&cost, grid, 0..2, &mut one, &mut two).is_err());
+}

@@ -130,6 +130,7 @@ struct Graphs<'p> {
     base_file: &'p str,
     agg_file: &'p str,
     executor: &'p Option<Executor>,
+    threads: usize,
     shape: [usize; 5],
     base_time: Duration,
     passes: Vec<Duration>,
@@ -179,6 +180,50 @@ impl Aggregator for Graphs<'_> {
         self.passes.push(t0.elapsed());
         Ok(())
     }
+
+    fn regress<const L: usize>(
+        &mut self,
+        cost: &[f32],
+        grid: Grid,
+        disparity: &mut [f32],
+        uncertainty: &mut [f32],
+    ) -> std::result::Result<(), dv_core::Error> {
+        regress_bands::<L>(self.threads, cost, grid, disparity, uncertainty)
+    }
+}
+
+/// The fused regression split into one band of rows per thread (`Options::threads`; the
+/// graph runs use the same count). Pixels are independent, so the result is bit-identical to
+/// one band.
+fn regress_bands<const L: usize>(
+    threads: usize,
+    cost: &[f32],
+    grid: Grid,
+    disparity: &mut [f32],
+    uncertainty: &mut [f32],
+) -> std::result::Result<(), dv_core::Error> {
+    let (height, width) = (grid.height(), grid.width());
+    let bands = threads.clamp(1, height);
+    if bands == 1 || disparity.len() != height * width || uncertainty.len() != height * width {
+        // One band (or wrong lengths, which this call reports).
+        return dv_core::regress::regress::<L>(cost, grid, disparity, uncertainty);
+    }
+    let band = height.div_ceil(bands) * width;
+    std::thread::scope(|s| {
+        let jobs: Vec<_> = disparity
+            .chunks_mut(band)
+            .zip(uncertainty.chunks_mut(band))
+            .enumerate()
+            .map(|(i, (d, u))| {
+                let first = i * band / width;
+                let rows = first..first + d.len() / width;
+                s.spawn(move || dv_core::regress::regress_rows::<L>(cost, grid, rows, d, u))
+            })
+            .collect();
+        // A panic in a band is a bug in dv-core: pass it on rather than hide it.
+        jobs.into_iter()
+            .try_for_each(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+    })
 }
 
 /// The graphs' input shapes for `channels`: the images `[1,3,H,W]`, the volume
@@ -374,6 +419,7 @@ impl Pipeline {
             base_file: &self.base.file,
             agg_file: &self.aggregator.file,
             executor: &self.executor,
+            threads: self.options.threads,
             shape: [1, channels, LEVELS, grid.h(), grid.w()],
             base_time: Duration::ZERO,
             passes: Vec::new(),
@@ -433,7 +479,7 @@ impl Pipeline {
         graphs.base(&view, &mut cost)?;
         timings.base = graphs.base_time;
         let (mut d, mut u) = (vec![0.0f32; f.pw * f.ph], vec![0.0f32; f.pw * f.ph]);
-        dv_core::regress::regress::<LEVELS>(&cost, f.grid, &mut d, &mut u)?;
+        graphs.regress::<LEVELS>(&cost, f.grid, &mut d, &mut u)?;
         timings.sampler = t0.elapsed();
         let disparity = f.crop(&d);
         Ok(Output {
