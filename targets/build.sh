@@ -41,7 +41,15 @@ lo=$(echo "$triple" | tr '-' '_')
 # tract-linalg assembles its kernels with the target's C compiler.
 export "CC_${lo}=$cc"
 [ -n "$linker" ] && export "CARGO_TARGET_${up}_LINKER=$linker"
-export "CARGO_TARGET_${up}_RUSTFLAGS=-C target-cpu=$cpu -C target-feature=+crt-static"
+rustflags="-C target-cpu=$cpu -C target-feature=+crt-static"
+if [ "$board" = armv7 ]; then
+  # GNU ld mislinks a static armv7 binary whose .text passes 16 MiB (Thumb-2 branch range):
+  # it dies at start-up (targets/README.md). rust-lld, driven by the same gcc, inserts the
+  # range-extension thunks. rustup ships it with an `ld.lld` wrapper in gcc-ld/.
+  gcc_ld="$(rustc --print sysroot)/lib/rustlib/$(rustc -vV | sed -n 's/^host: //p')/bin/gcc-ld"
+  rustflags="$rustflags -C link-arg=-fuse-ld=lld -C link-arg=-B$gcc_ld"
+fi
+export "CARGO_TARGET_${up}_RUSTFLAGS=$rustflags"
 cargo build -q --profile "$profile" -p dv-cli --target "$triple" "${features[@]}"
 dir=${CARGO_TARGET_DIR:-target}
 echo "$dir/$triple/$profile/dv"
