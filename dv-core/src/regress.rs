@@ -118,6 +118,14 @@ fn sum4(n: usize, f: impl FnMut(usize) -> f64) -> f64 {
     fold4(n, 0.0, f, |a, b| a + b)
 }
 
+/// A segment's four exponentials by distance from its largest: `E·R^i`, `i = 0..4`.
+#[inline(always)]
+fn geometric_run(e: f32, r: f32) -> [f32; 4] {
+    let t1 = e * r;
+    let t2 = t1 * r;
+    [e, t1, t2, t2 * r]
+}
+
 /// Disparity and uncertainty of one pixel from its `L` interpolated logits.
 ///
 /// Segment `k` holds the upsampled logits `a + (2j+1)/8·Δ` (`j = 0..4`, at `D = 4k + 2 + j`),
@@ -153,12 +161,11 @@ fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>) -> (f32, f32) {
     }
     let (e_first, e_last) = (s.args[0][n] as f64, s.args[1][n] as f64);
     for k in 0..n {
-        let (e, r) = (s.args[0][k], s.args[1][k]);
-        let (t1, t2) = (e * r, e * r * r);
-        let t3 = t2 * r;
-        let mass = (e + t1) + (t2 + t3);
-        let by_distance = t1 + 2.0 * t2 + 3.0 * t3; // Σ i·t_i, i = distance from the largest
-                                                    // Falling: the largest is at j = 0, so Σ j·w_j = by_distance; rising: 3·mass − that.
+        let [t0, t1, t2, t3] = geometric_run(s.args[0][k], s.args[1][k]);
+        let mass = (t0 + t1) + (t2 + t3);
+        // Σ i·t_i, i = distance from the largest. Falling: the largest is at j = 0, so
+        // Σ j·w_j = by_distance; rising: 3·mass − that.
+        let by_distance = t1 + 2.0 * t2 + 3.0 * t3;
         s.mass[k] = mass;
         s.moment[k] = by_distance + s.up[k] * (3.0 * mass - 2.0 * by_distance);
     }
@@ -185,8 +192,7 @@ fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>) -> (f32, f32) {
     });
     let k = if d > 2.0 { ((d - 2.0) / 4.0) as usize } else { n }; // truncation = floor here
     if k < n && d < s.start[k] + 3.0 {
-        let (e, r) = (s.args[0][k], s.args[1][k]);
-        let t = [e, e * r, e * r * r, e * r * r * r];
+        let t = geometric_run(s.args[0][k], s.args[1][k]);
         for j in 0..4 {
             let w = if s.up[k] > 0.0 { t[3 - j] } else { t[j] };
             half += w as f64 * below(s.start[k] + j as f64);
