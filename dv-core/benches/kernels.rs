@@ -5,7 +5,7 @@
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use dv_core::ddim::{EpsCoef, StepCoef};
 use dv_core::volume::{build, Features, Recipe};
-use dv_core::{filter, regress, twohot, Grid, NoiseSource, Pcg32, Schedule};
+use dv_core::{filter, regress, twohot, Grid, Map, NoiseSource, Pcg32, Schedule};
 use half::f16;
 use std::hint::black_box;
 
@@ -61,7 +61,13 @@ fn kernels(c: &mut Criterion) {
     let mut th = vec![0.0; L * cells];
     g.bench_function("twohot", |b| {
         b.iter(|| {
-            twohot::reduce(black_box(&disp), grid, 4 * L, &mut reduced).unwrap();
+            twohot::reduce(
+                Map::all("d", black_box(&disp), grid).unwrap(),
+                grid,
+                4 * L,
+                &mut reduced,
+            )
+            .unwrap();
             twohot::encode(&reduced, L, true, &mut th).unwrap();
         })
     });

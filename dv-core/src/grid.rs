@@ -65,3 +65,86 @@ impl Grid {
         self.height() * self.width()
     }
 }
+
+/// Which full-resolution pixels a map holds.
+///
+/// The ×4 reduction of a disparity map (two-hot, paper Eq. 5) and renewal's reliability test
+/// (§3.3) read only the 2×2 centre block of each 4×4 cell — bilinear `align_corners=False`
+/// reduces ×4 that way — so a step whose full-resolution map feeds nothing else (integration
+/// weight 0, not the last, nobody observing) is regressed at those pixels alone: a quarter
+/// of the work, bit-identical values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pixels {
+    /// Every pixel: `4h × 4w`, row-major.
+    All,
+    /// Rows `4i+1, 4i+2` and columns `4j+1, 4j+2` of each cell: `2h × 2w`, row-major.
+    Centres,
+}
+
+impl Pixels {
+    /// Rows of a map in this layout.
+    pub fn rows(self, grid: Grid) -> usize {
+        match self {
+            Pixels::All => grid.height(),
+            Pixels::Centres => 2 * grid.h(),
+        }
+    }
+
+    /// Columns of a map in this layout.
+    pub fn cols(self, grid: Grid) -> usize {
+        match self {
+            Pixels::All => grid.width(),
+            Pixels::Centres => 2 * grid.w(),
+        }
+    }
+
+    /// Elements of a map in this layout.
+    pub fn len(self, grid: Grid) -> usize {
+        self.rows(grid) * self.cols(grid)
+    }
+
+    /// The full-resolution row (or column) of this layout's row (or column) `i`.
+    #[inline]
+    pub fn full(self, i: usize) -> usize {
+        match self {
+            Pixels::All => i,
+            Pixels::Centres => DOWNSAMPLE * (i / 2) + 1 + i % 2,
+        }
+    }
+}
+
+/// A full-resolution map (disparity, uncertainty) in either [`Pixels`] layout.
+#[derive(Debug, Clone, Copy)]
+pub struct Map<'a> {
+    data: &'a [f32],
+    pixels: Pixels,
+    cols: usize,
+}
+
+impl<'a> Map<'a> {
+    /// `data` in layout `pixels` over `grid`; `what` names it in a length error.
+    pub fn new(what: &'static str, data: &'a [f32], pixels: Pixels, grid: Grid) -> Result<Self, Error> {
+        crate::error::check_len(what, data.len(), pixels.len(grid))?;
+        Ok(Map {
+            data,
+            pixels,
+            cols: pixels.cols(grid),
+        })
+    }
+
+    /// A map of every pixel.
+    pub fn all(what: &'static str, data: &'a [f32], grid: Grid) -> Result<Self, Error> {
+        Map::new(what, data, Pixels::All, grid)
+    }
+
+    /// Centre sample `(a, b)` (`a, b ∈ {0, 1}`) of cell `(i, j)`: full-resolution pixel
+    /// `(4i + 1 + a, 4j + 1 + b)`.
+    #[inline]
+    pub fn centre(&self, i: usize, j: usize, a: usize, b: usize) -> f32 {
+        let (y, x) = match self.pixels {
+            Pixels::All => (DOWNSAMPLE * i + 1 + a, DOWNSAMPLE * j + 1 + b),
+            Pixels::Centres => (2 * i + a, 2 * j + b),
+        };
+        self.data[y * self.cols + x]
+    }
+}

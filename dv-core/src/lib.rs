@@ -68,7 +68,7 @@ pub mod workspace;
 pub use config::{Config, EpsFrom, Preset, Start};
 pub use error::{Error, SampleError};
 pub use filter::TimeBias;
-pub use grid::{Grid, DOWNSAMPLE};
+pub use grid::{Grid, Map, Pixels, DOWNSAMPLE};
 pub use metrics::Metrics;
 pub use noise::{NoiseSource, Pcg32, Replay};
 pub use renewal::Renewal;

@@ -20,11 +20,11 @@
 //! pixel.
 
 use crate::error::{check_len, Error};
-use crate::grid::{Grid, DOWNSAMPLE};
+use crate::grid::{Grid, Pixels, DOWNSAMPLE};
 
 /// Source taps of one output index along an axis upsampled ×4 with `align_corners=False`:
 /// `src = (i + 0.5)/4 − 0.5`, clamped below at 0 and above at `n − 1`.
-#[inline]
+#[inline(always)]
 fn taps(i: usize, n: usize) -> (usize, usize, f32) {
     // (i + 0.5)/4 − 0.5 = (2i − 3)/8; the fraction is a multiple of 1/8, exact in f32.
     let num = 2 * i as isize - 3;
@@ -134,7 +134,7 @@ fn geometric_run(e: f32, r: f32) -> [f32; 4] {
 /// segment's mass and moment follow in closed form. The uncertainty `Σ w·|D − d|` is
 /// `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is zero): whole segments below `d` in
 /// closed form, one straddling segment term by term.
-#[inline]
+#[inline(always)]
 fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>) -> (f32, f32) {
     let n = L - 1; // segments
                    // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger side.
@@ -212,15 +212,52 @@ pub fn regress<const L: usize>(
     disparity: &mut [f32],
     uncertainty: &mut [f32],
 ) -> Result<(), Error> {
-    regress_rows::<L>(cost, grid, 0..grid.height(), disparity, uncertainty)
+    regress_rows::<L>(cost, grid, Pixels::All, 0..grid.height(), disparity, uncertainty)
 }
 
-/// [`regress`] for the output rows `out_rows` only: `disparity` and `uncertainty` hold exactly
-/// those rows (`rows.len() × 4w`). Every pixel is computed on its own, so a frame split into
-/// row bands (one per thread) gives bit-identical results.
+/// [`regress`] at the pixels of layout `pixels` ([`Pixels::Centres`]: the ones the ×4
+/// reduction reads), rows `out_rows` of that layout only: `disparity` and `uncertainty` hold
+/// exactly those rows (`out_rows.len() × pixels.cols(grid)`). Every pixel is computed on its
+/// own, so any layout or split into row bands (one per thread) gives bit-identical values.
 pub fn regress_rows<const L: usize>(
     cost: &[f32],
     grid: Grid,
+    pixels: Pixels,
+    out_rows: core::ops::Range<usize>,
+    disparity: &mut [f32],
+    uncertainty: &mut [f32],
+) -> Result<(), Error> {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, the only feature `regress_rows_avx2` enables.
+        #[allow(unsafe_code)]
+        return unsafe { regress_rows_avx2::<L>(cost, grid, pixels, out_rows, disparity, uncertainty) };
+    }
+    regress_rows_any::<L>(cost, grid, pixels, out_rows, disparity, uncertainty)
+}
+
+/// [`regress_rows`] compiled for AVX2 (chosen at run time with `std` on x86-64): twice the
+/// lanes of the SSE2 baseline. No FMA and no reassociation, so every value is bit-identical
+/// to the baseline's.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+fn regress_rows_avx2<const L: usize>(
+    cost: &[f32],
+    grid: Grid,
+    pixels: Pixels,
+    out_rows: core::ops::Range<usize>,
+    disparity: &mut [f32],
+    uncertainty: &mut [f32],
+) -> Result<(), Error> {
+    regress_rows_any::<L>(cost, grid, pixels, out_rows, disparity, uncertainty)
+}
+
+/// The regression for whatever instruction set the caller was compiled for (inlined into it).
+#[inline(always)]
+fn regress_rows_any<const L: usize>(
+    cost: &[f32],
+    grid: Grid,
+    pixels: Pixels,
     out_rows: core::ops::Range<usize>,
     disparity: &mut [f32],
     uncertainty: &mut [f32],
@@ -228,26 +265,26 @@ pub fn regress_rows<const L: usize>(
     if L < 2 {
         return Err(Error::Dimensions("regression needs at least 2 levels"));
     }
-    if out_rows.start > out_rows.end || out_rows.end > grid.height() {
+    if out_rows.start > out_rows.end || out_rows.end > pixels.rows(grid) {
         return Err(Error::Dimensions("regression rows outside the image"));
     }
     let cells = grid.cells();
-    let (h, w, width) = (grid.h(), grid.w(), grid.width());
+    let (h, w, cols) = (grid.h(), grid.w(), pixels.cols(grid));
     check_len("cost", cost.len(), L * cells)?;
-    check_len("disparity", disparity.len(), out_rows.len() * width)?;
-    check_len("uncertainty", uncertainty.len(), out_rows.len() * width)?;
+    check_len("disparity", disparity.len(), out_rows.len() * cols)?;
+    check_len("uncertainty", uncertainty.len(), out_rows.len() * cols)?;
     // The column is interpolated in f64: with two near-equal modes far apart the disparity
     // moves ~30 px per unit of logit difference, so f32 interpolation error would show.
     let mut col = [0.0f64; L];
     let mut scratch = Scratch::<L>::new();
     // `rows[i]` = the vertical interpolation of cell `x_start + i` for this output row.
     let mut rows = [[0.0f64; L]; TILE];
-    for (row, oy) in out_rows.enumerate() {
-        let (y0, y1, fy) = taps(oy, h);
+    for (row, r) in out_rows.enumerate() {
+        let (y0, y1, fy) = taps(pixels.full(r), h);
         let fy = fy as f64;
         let mut x_start = usize::MAX; // first cell held in `rows`
-        for ox in 0..width {
-            let (x0, x1, fx) = taps(ox, w);
+        for c in 0..cols {
+            let (x0, x1, fx) = taps(pixels.full(c), w);
             if x_start == usize::MAX || x1 >= x_start + TILE {
                 // Refill from x0: every later pixel's taps are ≥ x0.
                 x_start = x0;
@@ -265,8 +302,8 @@ pub fn regress_rows<const L: usize>(
                 *v = p + fx * (q - p);
             }
             let (d, u) = pixel(&col, &mut scratch);
-            disparity[row * width + ox] = d;
-            uncertainty[row * width + ox] = u;
+            disparity[row * cols + c] = d;
+            uncertainty[row * cols + c] = u;
         }
     }
     Ok(())

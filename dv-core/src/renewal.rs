@@ -5,7 +5,7 @@
 //! block, as bilinear `align_corners=False` reduces) is positive; reliability is cumulative.
 
 use crate::error::{check_len, Error};
-use crate::grid::{Grid, DOWNSAMPLE};
+use crate::grid::{Grid, Map};
 
 /// What an unreliable cell's state is reset to (all in x-space).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -33,29 +33,27 @@ pub struct Renewal {
 }
 
 /// `reliable |= any(keep)` over each cell's 2×2 centre block. `reliable` holds 0.0 / 1.0.
+/// The maps may hold every pixel or the centres only ([`Pixels`](crate::grid::Pixels)).
 pub fn update_reliable(
-    disparity: &[f32],
-    base: &[f32],
-    uncertainty: &[f32],
+    disparity: Map<'_>,
+    base: Map<'_>,
+    uncertainty: Map<'_>,
     grid: Grid,
     renewal: &Renewal,
     reliable: &mut [f32],
 ) -> Result<(), Error> {
-    check_len("disparity", disparity.len(), grid.pixels())?;
-    check_len("base disparity", base.len(), grid.pixels())?;
-    check_len("uncertainty", uncertainty.len(), grid.pixels())?;
     check_len("reliable", reliable.len(), grid.cells())?;
-    let width = grid.width();
-    let keep = |p: usize| (disparity[p] - base[p]).abs() < renewal.tau_base && uncertainty[p] < renewal.tau_unc;
     for i in 0..grid.h() {
         for j in 0..grid.w() {
             let r = &mut reliable[i * grid.w() + j];
             if *r != 0.0 {
                 continue;
             }
-            let (y, x) = (DOWNSAMPLE * i + 1, DOWNSAMPLE * j + 1);
-            let p = y * width + x;
-            if keep(p) || keep(p + 1) || keep(p + width) || keep(p + width + 1) {
+            let keep = |a, b| {
+                (disparity.centre(i, j, a, b) - base.centre(i, j, a, b)).abs() < renewal.tau_base
+                    && uncertainty.centre(i, j, a, b) < renewal.tau_unc
+            };
+            if keep(0, 0) || keep(0, 1) || keep(1, 0) || keep(1, 1) {
                 *r = 1.0;
             }
         }

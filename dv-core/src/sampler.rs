@@ -7,7 +7,7 @@ use crate::config::{Config, EpsFrom, Start};
 use crate::ddim::{EpsCoef, StepCoef};
 use crate::error::{Error, SampleError};
 use crate::filter::TimeBias;
-use crate::grid::Grid;
+use crate::grid::{Grid, Map, Pixels};
 use crate::noise::NoiseSource;
 use crate::renewal::{self, Value};
 use crate::schedule::{DdimStep, Schedule, MAX_STEPS};
@@ -26,17 +26,18 @@ pub trait Aggregator {
     /// The DiffuVolume network's cost on `V ⊙ W`; `filter` is `W`, `[L][h][w]`, broadcast over
     /// channels. An implementation may form the product itself or hand both to its graph.
     fn filtered(&mut self, volume: &VolumeView<'_>, filter: &[f32], cost: &mut [f32]) -> Result<(), Self::Error>;
-    /// The fused regression of a cost into full-resolution disparity and uncertainty
-    /// (DESIGN §3), run after every pass. The default is [`regress::regress`] on the calling
-    /// thread; an implementation with threads can split the rows ([`regress::regress_rows`]).
+    /// The fused regression of a cost into disparity and uncertainty at the pixels of layout
+    /// `pixels` (DESIGN §3), run after every pass. The default is [`regress::regress_rows`] over
+    /// all rows on the calling thread; an implementation with threads can split the rows.
     fn regress<const L: usize>(
         &mut self,
         cost: &[f32],
         grid: Grid,
+        pixels: Pixels,
         disparity: &mut [f32],
         uncertainty: &mut [f32],
     ) -> Result<(), Error> {
-        regress::regress::<L>(cost, grid, disparity, uncertainty)
+        regress::regress_rows::<L>(cost, grid, pixels, 0..pixels.rows(grid), disparity, uncertainty)
     }
 }
 
@@ -51,7 +52,8 @@ pub struct StepReport<'a> {
     pub t_next: i32,
     /// The step's filter `W` (`[L][h][w]`).
     pub filter: &'a [f32],
-    /// The step's disparity (full resolution).
+    /// The step's disparity (full resolution: [`Sampler::run_observed`] regresses every step
+    /// at every pixel).
     pub disparity: &'a [f32],
     /// The step's uncertainty (full resolution).
     pub uncertainty: &'a [f32],
@@ -94,6 +96,10 @@ impl<'b, const L: usize> Sampler<'b, L> {
     }
 
     /// Runs one frame; the result is in `ws` ([`Workspace::disparity`], [`Workspace::uncertainty`]).
+    ///
+    /// Steps whose full-resolution disparity nothing uses (integration weight 0, not the last)
+    /// are regressed at the cell centres only ([`Pixels::Centres`]); the result is
+    /// bit-identical to [`Sampler::run_observed`]'s.
     pub fn run<A: Aggregator, N: NoiseSource>(
         &self,
         volume: &VolumeView<'_>,
@@ -101,17 +107,31 @@ impl<'b, const L: usize> Sampler<'b, L> {
         noise: &mut N,
         ws: &mut Workspace<'_, L>,
     ) -> Result<(), SampleError<A::Error>> {
-        self.run_observed(volume, agg, noise, ws, |_| {})
+        self.sample(volume, agg, noise, ws, false, |_| {})
     }
 
     /// [`Sampler::run`], calling `observer` after every step (per-step disparities, the
-    /// filter's entropy, …).
+    /// filter's entropy, …); every step is regressed at full resolution for it.
     pub fn run_observed<A: Aggregator, N: NoiseSource, F: FnMut(&StepReport<'_>)>(
         &self,
         volume: &VolumeView<'_>,
         agg: &mut A,
         noise: &mut N,
         ws: &mut Workspace<'_, L>,
+        observer: F,
+    ) -> Result<(), SampleError<A::Error>> {
+        self.sample(volume, agg, noise, ws, true, observer)
+    }
+
+    /// The reverse process (DESIGN §1.4); `every_step_full` regresses every step at every
+    /// pixel (the observer sees them), else only the steps integration or the output needs.
+    fn sample<A: Aggregator, N: NoiseSource, F: FnMut(&StepReport<'_>)>(
+        &self,
+        volume: &VolumeView<'_>,
+        agg: &mut A,
+        noise: &mut N,
+        ws: &mut Workspace<'_, L>,
+        every_step_full: bool,
         mut observer: F,
     ) -> Result<(), SampleError<A::Error>> {
         let grid = ws.grid;
@@ -120,11 +140,17 @@ impl<'b, const L: usize> Sampler<'b, L> {
         }
         let cfg = &self.config;
         let has_base = cfg.needs_base();
+        let maxdisp = regress::maxdisp(L);
         if has_base {
             agg.base(volume, ws.cost).map_err(SampleError::Aggregator)?;
             finite("base cost", ws.cost)?;
-            agg.regress::<L>(ws.cost, grid, ws.base, ws.uncertainty)?;
-            twohot::reduce(ws.base, grid, regress::maxdisp(L), ws.reduced_base)?;
+            agg.regress::<L>(ws.cost, grid, Pixels::All, ws.base, ws.uncertainty)?;
+            twohot::reduce(
+                Map::all("base disparity", ws.base, grid)?,
+                grid,
+                maxdisp,
+                ws.reduced_base,
+            )?;
             integrate::accumulate(ws.output, ws.base, cfg.weights[0], true)?;
         }
         match cfg.start {
@@ -141,11 +167,23 @@ impl<'b, const L: usize> Sampler<'b, L> {
             agg.filtered(volume, ws.filter, ws.cost)
                 .map_err(SampleError::Aggregator)?;
             finite("filtered cost", ws.cost)?;
-            agg.regress::<L>(ws.cost, grid, ws.step_disparity, ws.uncertainty)?;
+            let (weight, first) = (cfg.weights[i + 1], i == 0 && !has_base);
+            let full = every_step_full || weight != 0.0 || step.update.is_none();
+            let pixels = if full { Pixels::All } else { Pixels::Centres };
+            let n = pixels.len(grid);
+            let (d, u) = (&mut ws.step_disparity[..n], &mut ws.uncertainty[..n]);
+            agg.regress::<L>(ws.cost, grid, pixels, d, u)?;
+            let d = Map::new("step disparity", &ws.step_disparity[..n], pixels, grid)?;
             if let Some(r) = &cfg.renewal {
-                renewal::update_reliable(ws.step_disparity, ws.base, ws.uncertainty, grid, r, ws.reliable)?;
+                let u = Map::new("uncertainty", &ws.uncertainty[..n], pixels, grid)?;
+                let base = Map::all("base disparity", ws.base, grid)?;
+                renewal::update_reliable(d, base, u, grid, r, ws.reliable)?;
             }
-            integrate::accumulate(ws.output, ws.step_disparity, cfg.weights[i + 1], i == 0 && !has_base)?;
+            if full {
+                integrate::accumulate(ws.output, ws.step_disparity, weight, first)?;
+            } else if first {
+                ws.output.fill(0.0); // `0·d`: the step adds nothing
+            }
             observer(&StepReport {
                 index: i,
                 t: step.t,
@@ -156,12 +194,13 @@ impl<'b, const L: usize> Sampler<'b, L> {
                 reliable: ws.reliable,
             });
             let Some(update) = step.update else { break };
+            twohot::reduce(d, grid, maxdisp, ws.reduced)?;
             self.advance(step, update.into(), ws, noise)?;
         }
         Ok(())
     }
 
-    /// DDIM update and renewal after a step's regression: `x ← sqrt(ᾱ_next)·x̂0 + c·ε + σ·z`,
+    /// DDIM update and renewal after a step's regression and reduction: `x ← sqrt(ᾱ_next)·x̂0 + c·ε + σ·z`,
     /// then `x ← where(reliable, x, renewal value)`.
     fn advance<N: NoiseSource>(
         &self,
@@ -170,9 +209,8 @@ impl<'b, const L: usize> Sampler<'b, L> {
         ws: &mut Workspace<'_, L>,
         noise: &mut N,
     ) -> Result<(), Error> {
-        let grid = ws.grid;
-        // x̂0 = clamp(2·two-hot(d) − 1, −1, 1), written over the consumed cost buffer.
-        twohot::reduce(ws.step_disparity, grid, regress::maxdisp(L), ws.reduced)?;
+        // x̂0 = clamp(2·two-hot(d) − 1, −1, 1) from the step's reduced disparity (`ws.reduced`),
+        // written over the consumed cost buffer.
         twohot::encode(ws.reduced, L, true, ws.cost)?;
         let x0 = &*ws.cost;
         let eps = EpsCoef::new(step.alpha_bar);

@@ -7,25 +7,22 @@
 //! one-hot.
 
 use crate::error::{check_len, Error};
-use crate::grid::{Grid, DOWNSAMPLE};
+use crate::grid::{Grid, Map, DOWNSAMPLE};
 
 /// Reduces a full-resolution disparity (pixels) to the 1/4 grid in bin units: clamp to
-/// `[0, maxdisp − 1]`, mean of the 2×2 centre block of each 4×4 cell, divided by 4.
-pub fn reduce(disparity: &[f32], grid: Grid, maxdisp: usize, out: &mut [f32]) -> Result<(), Error> {
-    check_len("disparity", disparity.len(), grid.pixels())?;
+/// `[0, maxdisp − 1]`, mean of the 2×2 centre block of each 4×4 cell, divided by 4. The map
+/// may hold every pixel or the centres only ([`Pixels`](crate::grid::Pixels)).
+pub fn reduce(disparity: Map<'_>, grid: Grid, maxdisp: usize, out: &mut [f32]) -> Result<(), Error> {
     check_len("reduced", out.len(), grid.cells())?;
     let top = (maxdisp - 1) as f32;
-    let width = grid.width();
+    let cl = |v: f32| v.clamp(0.0, top);
     for i in 0..grid.h() {
-        let r0 = &disparity[(DOWNSAMPLE * i + 1) * width..][..width];
-        let r1 = &disparity[(DOWNSAMPLE * i + 2) * width..][..width];
         for (j, o) in out[i * grid.w()..][..grid.w()].iter_mut().enumerate() {
-            let c = DOWNSAMPLE * j + 1;
-            let cl = |v: f32| v.clamp(0.0, top);
+            let at = |a, b| cl(disparity.centre(i, j, a, b));
             // Same association as bilinear interpolation at the block centre: rows then columns.
-            let a = (cl(r0[c]) + cl(r0[c + 1])) * 0.5;
-            let b = (cl(r1[c]) + cl(r1[c + 1])) * 0.5;
-            *o = (a + b) * 0.5 / DOWNSAMPLE as f32;
+            let top_row = (at(0, 0) + at(0, 1)) * 0.5;
+            let bottom_row = (at(1, 0) + at(1, 1)) * 0.5;
+            *o = (top_row + bottom_row) * 0.5 / DOWNSAMPLE as f32;
         }
     }
     Ok(())

@@ -5,8 +5,8 @@ use common::Toy;
 use dv_core::config::{Config, Preset, Weights};
 use dv_core::renewal::{Renewal, Value};
 use dv_core::{
-    filter, metrics, regress, renewal, twohot, Error, Grid, Pcg32, SampleError, Sampler, TimeBias, VolumeData,
-    VolumeView, Workspace, T,
+    filter, metrics, regress, renewal, twohot, Error, Grid, Map, Pcg32, Pixels, SampleError, Sampler, TimeBias,
+    VolumeData, VolumeView, Workspace, T,
 };
 
 const L: usize = 48;
@@ -118,7 +118,10 @@ fn wrongly_sized_buffers() {
         Err(Error::BufferSize { buffer: "cost", .. })
     ));
     assert!(regress::regress::<L>(&vec![0.0; L * c], grid, &mut vec![0.0; p + 1], &mut out).is_err());
-    assert!(twohot::reduce(&vec![0.0; p - 1], grid, 192, &mut vec![0.0; c]).is_err());
+    assert!(Map::all("d", &vec![0.0; p - 1], grid).is_err());
+    assert!(Map::new("d", &vec![0.0; p], Pixels::Centres, grid).is_err());
+    let full = Map::all("d", &out, grid).unwrap();
+    assert!(twohot::reduce(full, grid, 192, &mut vec![0.0; c + 1]).is_err());
     assert!(twohot::encode(&vec![0.0; c], L, false, &mut vec![0.0; L * c + 1]).is_err());
     assert!(filter::compute::<L>(&vec![0.0; L * c], &[0.0; L], &mut vec![0.0; L * c - 1]).is_err());
     assert!(filter::compute::<L>(&vec![0.0; L * c + 1], &[0.0; L], &mut vec![0.0; L * c + 1]).is_err());
@@ -127,7 +130,7 @@ fn wrongly_sized_buffers() {
         tau_unc: 1.0,
         value: Value::Uniform,
     };
-    assert!(renewal::update_reliable(&out, &out, &out, grid, &rn, &mut vec![0.0; c + 1]).is_err());
+    assert!(renewal::update_reliable(full, full, full, grid, &rn, &mut vec![0.0; c + 1]).is_err());
     assert!(renewal::apply(&mut vec![0.0; L * c], &vec![0.0; L * c], &[0.0; 0]).is_err());
     assert!(metrics::evaluate(&out, &vec![0.0; p + 3], 192.0).is_err());
     assert!(VolumeView::new(VolumeData::F32(&[0.0; 10]), 1, L, 2, 3).is_err());

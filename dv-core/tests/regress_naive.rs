@@ -3,7 +3,7 @@
 //! upper tap clamped to the edge), softmax over disparity, expectation — all in f64.
 //! Tolerance: 1e-4 px on disparity and uncertainty (DESIGN §3).
 
-use dv_core::{regress, Grid};
+use dv_core::{regress, Grid, Map, Pixels};
 use proptest::prelude::*;
 
 const L: usize = 48;
@@ -118,12 +118,43 @@ fn row_bands_are_bit_identical() {
     let (mut bd, mut bu) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
     for rows in [0..7, 7..8, 8..20] {
         let span = rows.start * width..rows.end * width;
-        regress::regress_rows::<L>(&cost, grid, rows, &mut bd[span.clone()], &mut bu[span]).unwrap();
+        regress::regress_rows::<L>(&cost, grid, Pixels::All, rows, &mut bd[span.clone()], &mut bu[span]).unwrap();
     }
     assert!(d.iter().zip(&bd).all(|(a, b)| a.to_bits() == b.to_bits()));
     assert!(u.iter().zip(&bu).all(|(a, b)| a.to_bits() == b.to_bits()));
     let mut one = vec![0.0; width];
     let mut two = vec![0.0; width];
-    assert!(regress::regress_rows::<L>(&cost, grid, 20..21, &mut one, &mut two).is_err());
-    assert!(regress::regress_rows::<L>(&cost, grid, 0..2, &mut one, &mut two).is_err());
+    assert!(regress::regress_rows::<L>(&cost, grid, Pixels::All, 20..21, &mut one, &mut two).is_err());
+    assert!(regress::regress_rows::<L>(&cost, grid, Pixels::All, 0..2, &mut one, &mut two).is_err());
+    assert!(regress::regress_rows::<L>(&cost, grid, Pixels::Centres, 10..11, &mut one, &mut two).is_err());
+}
+
+/// The centre layout (what the sampler computes for steps nothing integrates) holds exactly
+/// the full map's pixels at rows and columns `4i+1, 4i+2`, bit for bit, whole or in bands.
+#[test]
+fn centres_are_the_full_maps_pixels() {
+    let (h, w) = (4, 5);
+    let grid = Grid::new(h, w).unwrap();
+    let mut rng = dv_core::Pcg32::new(11);
+    let cost: Vec<f32> = (0..L * h * w).map(|_| 8.0 * (2.0 * rng.uniform() - 1.0)).collect();
+    let (mut d, mut u) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
+    regress::regress::<L>(&cost, grid, &mut d, &mut u).unwrap();
+    let c = Pixels::Centres;
+    let (rows, cols) = (c.rows(grid), c.cols(grid));
+    assert_eq!((rows, cols), (2 * h, 2 * w));
+    let (mut cd, mut cu) = (vec![0.0; c.len(grid)], vec![0.0; c.len(grid)]);
+    for band in [0..3, 3..8] {
+        let span = band.start * cols..band.end * cols;
+        regress::regress_rows::<L>(&cost, grid, c, band, &mut cd[span.clone()], &mut cu[span]).unwrap();
+    }
+    let full = Map::all("d", &d, grid).unwrap();
+    let centres = Map::new("d", &cd, c, grid).unwrap();
+    for (y, x) in (0..rows).flat_map(|y| (0..cols).map(move |x| (y, x))) {
+        let p = c.full(y) * grid.width() + c.full(x);
+        assert_eq!(cd[y * cols + x].to_bits(), d[p].to_bits(), "disparity at {y},{x}");
+        assert_eq!(cu[y * cols + x].to_bits(), u[p].to_bits(), "uncertainty at {y},{x}");
+        let (i, j, a, b) = (y / 2, x / 2, y % 2, x % 2);
+        assert_eq!(full.centre(i, j, a, b).to_bits(), centres.centre(i, j, a, b).to_bits());
+        assert_eq!(c.full(y), 4 * i + 1 + a);
+    }
 }

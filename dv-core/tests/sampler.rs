@@ -5,7 +5,7 @@ mod common;
 use common::Toy;
 use dv_core::config::{Config, Preset, Start};
 use dv_core::renewal::{Renewal, Value};
-use dv_core::{Grid, Pcg32, Replay, SampleError, Sampler, TimeBias, VolumeData, VolumeView, Workspace, T};
+use dv_core::{Grid, Pcg32, Pixels, Replay, SampleError, Sampler, TimeBias, VolumeData, VolumeView, Workspace, T};
 
 const L: usize = 48;
 
@@ -151,7 +151,6 @@ fn renewal_resets_exactly_the_failing_cells() {
     let cells = grid.cells();
     let mut toy = Toy::new(frame.field());
     toy.kappa = 2.0;
-    // The base agrees with the filtered net only in the left half of the image.
     let config = Config {
         steps: 2,
         weights: dv_core::config::Weights::from_slice(&[0.5, 0.25, 0.25]).unwrap(),
@@ -162,26 +161,6 @@ fn renewal_resets_exactly_the_failing_cells() {
         }),
         ..Preset::AcvnetSceneflow.config()
     };
-    struct Split(Toy);
-    impl dv_core::Aggregator for Split {
-        type Error = &'static str;
-        fn base(&mut self, v: &VolumeView<'_>, cost: &mut [f32]) -> Result<(), Self::Error> {
-            self.0.base(v, cost)?;
-            for (i, c) in cost.iter_mut().enumerate() {
-                let x = i % v.w();
-                if x >= v.w() / 2 {
-                    // Shift the base's peak by 2 bins (8 px) on the right half.
-                    let l = (i / v.cells()) as f32;
-                    let t = self.0.target[i % v.cells()] + 2.0;
-                    *c = -self.0.kappa * (l - t) * (l - t);
-                }
-            }
-            Ok(())
-        }
-        fn filtered(&mut self, v: &VolumeView<'_>, w: &[f32], cost: &mut [f32]) -> Result<(), Self::Error> {
-            self.0.filtered(v, w, cost)
-        }
-    }
     let sentinel = 0.123_456_7f32;
     // Draw order: (start is two-hot: none) step 1 DDIM noise, step 1 renewal draw.
     let mut recorded = vec![0.0f32; L * cells];
@@ -272,5 +251,105 @@ fn start_state_is_the_base_two_hot() {
         let col: Vec<f32> = (0..L).map(|l| first[l * cells + cell]).collect();
         let sum: f32 = col.iter().sum();
         assert!((sum - 1.0).abs() < 1e-5, "cell {cell}: filter sums to {sum}");
+    }
+}
+
+/// The toy whose base agrees with the filtered net only in the left half of the image.
+struct Split(Toy);
+impl dv_core::Aggregator for Split {
+    type Error = &'static str;
+    fn base(&mut self, v: &VolumeView<'_>, cost: &mut [f32]) -> Result<(), Self::Error> {
+        self.0.base(v, cost)?;
+        for (i, c) in cost.iter_mut().enumerate() {
+            let x = i % v.w();
+            if x >= v.w() / 2 {
+                // Shift the base's peak by 2 bins (8 px) on the right half.
+                let l = (i / v.cells()) as f32;
+                let t = self.0.target[i % v.cells()] + 2.0;
+                *c = -self.0.kappa * (l - t) * (l - t);
+            }
+        }
+        Ok(())
+    }
+    fn filtered(&mut self, v: &VolumeView<'_>, w: &[f32], cost: &mut [f32]) -> Result<(), Self::Error> {
+        self.0.filtered(v, w, cost)
+    }
+}
+
+/// An aggregator recording the layout of every regression it is asked for.
+struct Recording<A> {
+    inner: A,
+    layouts: Vec<Pixels>,
+}
+
+impl<A: dv_core::Aggregator> dv_core::Aggregator for Recording<A> {
+    type Error = A::Error;
+    fn base(&mut self, v: &VolumeView<'_>, cost: &mut [f32]) -> Result<(), Self::Error> {
+        self.inner.base(v, cost)
+    }
+    fn filtered(&mut self, v: &VolumeView<'_>, w: &[f32], cost: &mut [f32]) -> Result<(), Self::Error> {
+        self.inner.filtered(v, w, cost)
+    }
+    fn regress<const N: usize>(
+        &mut self,
+        cost: &[f32],
+        grid: Grid,
+        pixels: Pixels,
+        d: &mut [f32],
+        u: &mut [f32],
+    ) -> Result<(), dv_core::Error> {
+        self.layouts.push(pixels);
+        dv_core::regress::regress_rows::<N>(cost, grid, pixels, 0..pixels.rows(grid), d, u)
+    }
+}
+
+/// `run` regresses the steps nothing integrates at the cell centres only, and its outputs
+/// (disparity, uncertainty, base, reliability) are bit-identical to `run_observed`'s, which
+/// regresses every step at full resolution.
+#[test]
+fn centre_only_steps_change_no_bit() {
+    use Pixels::{All, Centres};
+    let frame = Frame::new(4, 6);
+    let cases = [
+        (Preset::AcvnetSceneflow, vec![All, Centres, Centres, Centres, All, All]),
+        (Preset::PcwnetKitti12, vec![All, Centres, Centres, All]),
+        (Preset::IgevKitti15, vec![All, All, All]),
+        (Preset::Paper, vec![All, Centres, Centres, Centres, All, All]),
+        (Preset::NoIteration, vec![All]),
+    ];
+    for (preset, want) in cases {
+        let config = preset.config();
+        let sampler = Sampler::<L>::new(config.clone(), TimeBias::new(&frame.bias).unwrap()).unwrap();
+        let go = |observe: bool| {
+            let mut toy = Toy::new(frame.field());
+            toy.kappa = 8.0;
+            // Some cells pass renewal's test, some do not.
+            let mut agg = Recording {
+                inner: Split(toy),
+                layouts: Vec::new(),
+            };
+            let mut slab = vec![0.0; Workspace::<L>::len(frame.grid, &config)];
+            let mut ws = Workspace::<L>::new(frame.grid, &config, &mut slab).unwrap();
+            let mut noise = Pcg32::new(3);
+            if observe {
+                sampler.run_observed(&frame.view(), &mut agg, &mut noise, &mut ws, |_| {})
+            } else {
+                sampler.run(&frame.view(), &mut agg, &mut noise, &mut ws)
+            }
+            .unwrap();
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let out = [ws.disparity(), ws.uncertainty(), ws.base_disparity(), ws.reliable()].map(bits);
+            (out, agg.layouts)
+        };
+        let ((fast, layouts), (observed, every)) = (go(false), go(true));
+        assert_eq!(layouts, want, "{preset}: layouts");
+        assert!(every.iter().all(|&p| p == All), "{preset}: observed run");
+        assert_eq!(fast, observed, "{preset}: outputs differ");
+        let reliable = &fast[3];
+        let kept = reliable.iter().filter(|&&r| r != 0).count();
+        assert!(
+            preset == Preset::NoIteration || (0 < kept && kept < reliable.len()),
+            "{preset}: {kept} reliable"
+        );
     }
 }

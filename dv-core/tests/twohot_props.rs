@@ -1,6 +1,6 @@
 //! Property tests of the two-hot invariants (DESIGN §1.2).
 
-use dv_core::{twohot, Grid};
+use dv_core::{twohot, Grid, Map, Pixels};
 use proptest::prelude::*;
 
 const L: usize = 48;
@@ -48,7 +48,16 @@ proptest! {
     fn full_resolution_path(vals in prop::collection::vec(-20.0f32..260.0, 8 * 12)) {
         let grid = Grid::from_image(8, 12).unwrap();
         let mut reduced = vec![0.0; grid.cells()];
-        twohot::reduce(&vals, grid, 4 * L, &mut reduced).unwrap();
+        twohot::reduce(Map::all("d", &vals, grid).unwrap(), grid, 4 * L, &mut reduced).unwrap();
+        // The centre layout holds just the pixels the reduction reads: same bits.
+        let c = Pixels::Centres;
+        let centres: Vec<f32> = (0..c.rows(grid))
+            .flat_map(|y| (0..c.cols(grid)).map(move |x| (y, x)))
+            .map(|(y, x)| vals[c.full(y) * 12 + c.full(x)])
+            .collect();
+        let mut from_centres = vec![0.0; grid.cells()];
+        twohot::reduce(Map::new("d", &centres, c, grid).unwrap(), grid, 4 * L, &mut from_centres).unwrap();
+        prop_assert!(reduced.iter().zip(&from_centres).all(|(a, b)| a.to_bits() == b.to_bits()));
         let mut p = vec![0.0; L * grid.cells()];
         twohot::encode(&reduced, L, false, &mut p).unwrap();
         for cell in 0..grid.cells() {

@@ -3,7 +3,7 @@
 
 mod common;
 use common::{flat, rel, vectors};
-use dv_core::{filter, regress, schedule, twohot, Grid, Schedule};
+use dv_core::{filter, regress, schedule, twohot, Grid, Map, Schedule};
 
 #[test]
 fn schedule_matches_vectors() {
@@ -77,7 +77,7 @@ fn twohot_matches_vectors() {
         let maxdisp = case["maxdisp"].as_u64().expect("maxdisp") as usize;
         let levels = maxdisp / 4;
         let mut reduced = vec![0.0; grid.cells()];
-        twohot::reduce(&disp, grid, maxdisp, &mut reduced).expect("reduce");
+        twohot::reduce(Map::all("d", &disp, grid).expect("map"), grid, maxdisp, &mut reduced).expect("reduce");
         let mut got = vec![0.0; levels * grid.cells()];
         twohot::encode(&reduced, levels, false, &mut got).expect("encode");
         assert_eq!(got.len(), want.len());

@@ -7,7 +7,7 @@ use crate::error::{Error, Result};
 use crate::graph::{self, int8_file, Graph, Plan, Precision};
 use dv_core::config::Config;
 use dv_core::volume::{build, Features, VolumeData, VolumeView};
-use dv_core::{Aggregator, Grid, NoiseSource, Pcg32, Sampler, TimeBias, Workspace};
+use dv_core::{Aggregator, Grid, NoiseSource, Pcg32, Pixels, Sampler, TimeBias, Workspace};
 use half::f16;
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
@@ -185,10 +185,11 @@ impl Aggregator for Graphs<'_> {
         &mut self,
         cost: &[f32],
         grid: Grid,
+        pixels: Pixels,
         disparity: &mut [f32],
         uncertainty: &mut [f32],
     ) -> std::result::Result<(), dv_core::Error> {
-        regress_bands::<L>(self.threads, cost, grid, disparity, uncertainty)
+        regress_bands::<L>(self.threads, cost, grid, pixels, disparity, uncertainty)
     }
 }
 
@@ -199,14 +200,16 @@ fn regress_bands<const L: usize>(
     threads: usize,
     cost: &[f32],
     grid: Grid,
+    pixels: Pixels,
     disparity: &mut [f32],
     uncertainty: &mut [f32],
 ) -> std::result::Result<(), dv_core::Error> {
-    let (height, width) = (grid.height(), grid.width());
+    let (height, width) = (pixels.rows(grid), pixels.cols(grid));
     let bands = threads.clamp(1, height);
+    let all = 0..height;
     if bands == 1 || disparity.len() != height * width || uncertainty.len() != height * width {
         // One band (or wrong lengths, which this call reports).
-        return dv_core::regress::regress::<L>(cost, grid, disparity, uncertainty);
+        return dv_core::regress::regress_rows::<L>(cost, grid, pixels, all, disparity, uncertainty);
     }
     let band = height.div_ceil(bands) * width;
     std::thread::scope(|s| {
@@ -217,7 +220,7 @@ fn regress_bands<const L: usize>(
             .map(|(i, (d, u))| {
                 let first = i * band / width;
                 let rows = first..first + d.len() / width;
-                s.spawn(move || dv_core::regress::regress_rows::<L>(cost, grid, rows, d, u))
+                s.spawn(move || dv_core::regress::regress_rows::<L>(cost, grid, pixels, rows, d, u))
             })
             .collect();
         // A panic in a band is a bug in dv-core: pass it on rather than hide it.
@@ -479,7 +482,7 @@ impl Pipeline {
         graphs.base(&view, &mut cost)?;
         timings.base = graphs.base_time;
         let (mut d, mut u) = (vec![0.0f32; f.pw * f.ph], vec![0.0f32; f.pw * f.ph]);
-        graphs.regress::<LEVELS>(&cost, f.grid, &mut d, &mut u)?;
+        graphs.regress::<LEVELS>(&cost, f.grid, Pixels::All, &mut d, &mut u)?;
         timings.sampler = t0.elapsed();
         let disparity = f.crop(&d);
         Ok(Output {
@@ -518,9 +521,9 @@ impl Pipeline {
         let keep = self.options.keep_steps;
         let mut steps = Vec::new();
         let mut observed = Ok(());
-        sampler
-            .run_observed(&view, &mut graphs, noise, &mut ws, |r| {
-                if keep && observed.is_ok() {
+        let ran = if keep {
+            sampler.run_observed(&view, &mut graphs, noise, &mut ws, |r| {
+                if observed.is_ok() {
                     match dv_core::filter::mean_entropy(r.filter, LEVELS) {
                         Ok(entropy) => steps.push(Step {
                             t: r.t,
@@ -535,10 +538,14 @@ impl Pipeline {
                     }
                 }
             })
-            .map_err(|e| match e {
-                dv_core::SampleError::Core(c) => Error::Core(c),
-                dv_core::SampleError::Aggregator(a) => a,
-            })?;
+        } else {
+            // Steps nobody keeps are regressed at the cell centres only (bit-identical output).
+            sampler.run(&view, &mut graphs, noise, &mut ws)
+        };
+        ran.map_err(|e| match e {
+            dv_core::SampleError::Core(c) => Error::Core(c),
+            dv_core::SampleError::Aggregator(a) => a,
+        })?;
         observed?;
         timings.sampler = t0.elapsed();
         timings.base = graphs.base_time;
