@@ -111,6 +111,7 @@ fn child(a: &BenchArgs) -> Result<ExitCode> {
         "passes": passes,
         "pass_ms": stage(&|t| t.passes.iter().map(|d| ms(*d)).sum::<f64>() / t.passes.len().max(1) as f64),
         "outside_graphs_ms": stage(&|t| ms(t.outside_graphs())),
+        "sampler_outside_ms": stage(&|t| ms(t.sampler_outside())),
         "frame_ms": stage(&|t| ms(t.total)),
         "peak_rss_mb": peak_rss_mb(),
     });
@@ -163,6 +164,8 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
                 &a.model.seed.to_string(),
                 "--memory-limit",
                 &a.model.memory_limit.to_string(),
+                "--retain",
+                &a.model.retain.to_string(),
             ]);
             if let Some(m) = &a.model.model {
                 cmd.arg("--model").arg(m);

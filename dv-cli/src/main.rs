@@ -13,10 +13,25 @@ mod run;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
+/// Freed blocks kept for the next frame's identical tensors (dv_tract::alloc): none until a
+/// command sets its `--retain` budget ([`retain`]).
+const RETAIN_BYTES: usize = 0;
+
+/// Sets the allocator's budget of retained bytes.
+pub(crate) fn retain(bytes: usize) {
+    GLOBAL.set_budget(bytes);
+}
+
 // The static x86_64 build: musl's malloc is slow for tract's per-op buffers (see Cargo.toml).
 #[cfg(all(target_env = "musl", target_arch = "x86_64"))]
 #[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static GLOBAL: dv_tract::alloc::RetainLarge<mimalloc::MiMalloc> =
+    dv_tract::alloc::RetainLarge::new(mimalloc::MiMalloc, RETAIN_BYTES);
+
+#[cfg(not(all(target_env = "musl", target_arch = "x86_64")))]
+#[global_allocator]
+static GLOBAL: dv_tract::alloc::RetainLarge<std::alloc::System> =
+    dv_tract::alloc::RetainLarge::new(std::alloc::System, RETAIN_BYTES);
 
 /// Stereo depth with DiffuVolume: a diffusion-model filter over the cost volume of a small
 /// stereo network, running on the CPU through tract. The reference model is built in.

@@ -40,6 +40,10 @@ pub struct ModelArgs {
     /// Refuse frames that need more working memory than this (MB)
     #[arg(long, default_value_t = 1024, value_name = "MB")]
     pub memory_limit: usize,
+    /// Keep up to this many MB of freed large buffers for the next frame's identical tensors:
+    /// faster frames, more resident memory (dv-cli/README.md, "Allocator"); 0 turns it off
+    #[arg(long, default_value_t = 1024, value_name = "MB")]
+    pub retain: usize,
     /// Fail unless the model covers disparities up to this many pixels
     #[arg(long, value_name = "PX")]
     pub max_disp: Option<f32>,
@@ -158,6 +162,7 @@ impl ModelArgs {
 
     /// A pipeline for the bundle with these options.
     pub fn pipeline(&self, bundle: Bundle, keep_steps: bool) -> Result<Pipeline> {
+        crate::retain(self.retain.saturating_mul(1 << 20));
         let options = Options {
             memory_limit_mb: self.memory_limit,
             keep_steps,

@@ -85,6 +85,11 @@ fn kernels(c: &mut Criterion) {
             black_box(&state);
         })
     });
+    // One `[L][h][w]` draw: a frame of the default preset takes five.
+    let mut gauss = vec![0.0f32; L * cells];
+    g.bench_function("noise_gaussian", |b| {
+        b.iter(|| rng.fill_gaussian(black_box(&mut gauss)).unwrap())
+    });
     g.finish();
 }
 

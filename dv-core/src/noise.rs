@@ -48,27 +48,85 @@ impl Pcg32 {
         (self.next_u32() >> 8) as f32 * (1.0 / 16_777_216.0)
     }
 
-    /// A pair of independent standard normals (Box–Muller on two uniforms in `(0, 1]`, `[0, 1)`).
+    /// A pair of independent standard normals (Box–Muller on two uniforms in `(0, 1]`, `[0, 1)`):
+    /// `(r·cos 2πu₂, r·sin 2πu₂)`, `r = sqrt(−2 ln u₁)`.
     #[inline]
     pub fn gaussian_pair(&mut self) -> (f32, f32) {
         let u1 = 1.0 - self.uniform(); // (0, 1]: ln never sees 0
         let u2 = self.uniform();
-        let r = libm::sqrtf(-2.0 * libm::logf(u1));
-        let (s, c) = libm::sincosf(core::f32::consts::TAU * u2);
-        (r * c, r * s)
+        box_muller(u1, u2)
     }
 }
 
+/// Box–Muller with branch-free f32 kernels, so a slice of pairs vectorises ([`NoiseSource`]
+/// fills draw the uniforms first, then transform them in one loop): `ln` by exponent split
+/// and an odd `atanh` series, `sin`/`cos` of whole turns by exact quadrant reduction (`4u₂`
+/// is exact, so is its distance to the nearest integer) and Taylor polynomials on
+/// `[−π/4, π/4]`, `√` by Newton steps. Within 5e-7 of the f64 transform of the same uniforms (tests/noise.rs).
+#[inline(always)]
+fn box_muller(u1: f32, u2: f32) -> (f32, f32) {
+    const ROUND: f32 = 12_582_912.0; // 1.5·2²³: adding it rounds to an integer (low bits)
+                                     // ln u₁ = e·ln 2 + ln m with m ∈ [√½, √2): u₁ ≥ 2⁻²⁴ is normal.
+    let bits = u1.to_bits();
+    let big = ((bits & 0x007f_ffff) > 0x0035_04f3) as u32; // mantissa above √2: halve m
+    let m = f32::from_bits((bits & 0x007f_ffff) | ((127 - big) << 23));
+    let e = ((bits >> 23) + big) as f32 - 127.0;
+    let f = m - 1.0;
+    let t = f / (2.0 + f); // ln m = 2·atanh(t), |t| ≤ 0.1716
+    let t2 = t * t;
+    let ln_m = 2.0 * t * (1.0 + t2 * (1.0 / 3.0 + t2 * (0.2 + t2 * (1.0 / 7.0 + t2 * (1.0 / 9.0)))));
+    let ln_u = e * 0.693_145_75 + (ln_m + e * 1.428_606_8e-6); // two-part ln 2
+    let r = sqrt_nonnegative((-2.0 * ln_u).max(0.0));
+    // 2π·u₂ = (q + x)·π/2 with q = round(4u₂), x ∈ [−½, ½].
+    let v = 4.0 * u2;
+    let rounded = v + ROUND;
+    let q = rounded.to_bits() & 3; // quadrant mod 4
+    let x = (v - (rounded - ROUND)) * core::f32::consts::FRAC_PI_2;
+    let x2 = x * x;
+    let sin = x * (1.0 - x2 * (1.0 / 6.0 - x2 * (1.0 / 120.0 - x2 * (1.0 / 5040.0 - x2 * (1.0 / 362_880.0)))));
+    let cos = 1.0 - x2 * (0.5 - x2 * (1.0 / 24.0 - x2 * (1.0 / 720.0 - x2 * (1.0 / 40_320.0))));
+    // Rotate by q quarter turns: odd q swaps, q ∈ {2, 3} negates sin, q ∈ {1, 2} negates cos.
+    let (s, c) = if q & 1 == 1 { (cos, sin) } else { (sin, cos) };
+    let s = f32::from_bits(s.to_bits() ^ ((q & 2) << 30));
+    let c = f32::from_bits(c.to_bits() ^ (((q + 1) & 2) << 30));
+    (r * c, r * s)
+}
+
+/// `√x` for `0 ≤ x < 2¹²⁶` as `x·x^(−½)`, the reciprocal root from the exponent-halving bit
+/// estimate and three Newton steps (relative error ~1e-7): `libm::sqrtf` is a scalar
+/// instruction call that keeps the Box–Muller loop from vectorising.
+#[inline(always)]
+fn sqrt_nonnegative(x: f32) -> f32 {
+    let mut y = f32::from_bits(0x5f37_5a86 - (x.to_bits() >> 1));
+    for _ in 0..3 {
+        y *= 1.5 - 0.5 * x * y * y;
+    }
+    x * y
+}
+
+/// Pairs transformed per batch in [`Pcg32::fill_gaussian`] (two stack arrays of uniforms).
+const BATCH: usize = 128;
+
 impl NoiseSource for Pcg32 {
     fn fill_gaussian(&mut self, out: &mut [f32]) -> Result<(), Error> {
-        let mut pairs = out.chunks_exact_mut(2);
-        for p in &mut pairs {
-            let (a, b) = self.gaussian_pair();
-            p[0] = a;
-            p[1] = b;
-        }
-        if let [last] = pairs.into_remainder() {
-            *last = self.gaussian_pair().0;
+        // Same draws in the same order as one `gaussian_pair` per pair (the last pair of an
+        // odd length keeps its first value), uniforms first so the transform vectorises.
+        let (mut u1, mut u2) = ([0.0f32; BATCH], [0.0f32; BATCH]);
+        for chunk in out.chunks_mut(2 * BATCH) {
+            let pairs = chunk.len().div_ceil(2);
+            for (a, b) in u1[..pairs].iter_mut().zip(&mut u2[..pairs]) {
+                *a = 1.0 - self.uniform();
+                *b = self.uniform();
+            }
+            let mut z = chunk.chunks_exact_mut(2);
+            for ((p, &a), &b) in (&mut z).zip(&u1).zip(&u2) {
+                let (g0, g1) = box_muller(a, b);
+                p[0] = g0;
+                p[1] = g1;
+            }
+            if let [last] = z.into_remainder() {
+                *last = box_muller(u1[pairs - 1], u2[pairs - 1]).0;
+            }
         }
         Ok(())
     }

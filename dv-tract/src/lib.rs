@@ -17,6 +17,7 @@
 //! # Ok::<(), dv_tract::Error>(())
 //! ```
 
+pub mod alloc;
 pub mod bundle;
 #[cfg(feature = "onnx")]
 pub mod convert;

@@ -86,6 +86,12 @@ impl Timings {
         let graphs = self.encoder + self.base + self.passes.iter().sum::<Duration>();
         self.total.saturating_sub(graphs + self.plan)
     }
+
+    /// The sampler's time outside its graph runs (filter, regression, DDIM, renewal, noise).
+    pub fn sampler_outside(&self) -> Duration {
+        let graphs = self.base + self.passes.iter().sum::<Duration>();
+        self.sampler.saturating_sub(graphs)
+    }
 }
 
 /// The result of one frame, cropped to the input size.

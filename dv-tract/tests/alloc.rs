@@ -1,0 +1,81 @@
+//! `RetainLarge` as this test binary's global allocator: large blocks are reused by class,
+//! zeroed when asked, kept only within the budget, and safe across threads.
+
+use dv_tract::alloc::RetainLarge;
+use std::alloc::System;
+
+#[global_allocator]
+static GLOBAL: RetainLarge<System> = RetainLarge::new(System, 64 << 20);
+
+const BIG: usize = 3 << 20; // 3 MiB: a class of its own (quarter octaves of 2 MiB)
+
+/// The tests share the global cache: run them one at a time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+#[test]
+fn a_freed_large_block_is_reused_and_zeroed_on_request() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    GLOBAL.set_budget(64 << 20);
+    GLOBAL.release();
+    let mut a = vec![7u8; BIG];
+    a[BIG - 1] = 9;
+    let pa = a.as_ptr();
+    drop(a);
+    assert!(GLOBAL.retained() >= BIG, "retained {}", GLOBAL.retained());
+    // A slightly smaller request of the same class gets the same block, zeroed.
+    let b = vec![0u8; BIG - 4096];
+    assert_eq!(b.as_ptr(), pa, "the retained block is handed out again");
+    assert!(b.iter().all(|&v| v == 0), "alloc_zeroed zeroes a reused block");
+    assert_eq!(GLOBAL.retained(), 0);
+    drop(b);
+    GLOBAL.release();
+    assert_eq!(GLOBAL.retained(), 0);
+}
+
+#[test]
+fn nothing_is_kept_past_the_budget() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    GLOBAL.release();
+    GLOBAL.set_budget(0);
+    drop(vec![1u8; BIG]);
+    assert_eq!(GLOBAL.retained(), 0, "budget 0 keeps nothing");
+    GLOBAL.set_budget(4 << 20);
+    drop(vec![1u8; BIG]);
+    drop(vec![1u8; BIG + (1 << 20)]); // another class: over the 4 MiB budget, freed
+    assert!(GLOBAL.retained() <= 4 << 20, "retained {}", GLOBAL.retained());
+    // Small blocks are never retained.
+    drop(vec![1u8; 1000]);
+    assert!(GLOBAL.retained() <= 4 << 20);
+    GLOBAL.release();
+    GLOBAL.set_budget(64 << 20);
+}
+
+#[test]
+fn realloc_keeps_the_contents_across_classes() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let mut v: Vec<u32> = (0..1000).collect(); // small
+    for n in [100_000usize, 1_000_000, 3_000_000] {
+        let old = v.len() as u32;
+        v.extend(old..n as u32); // grows through realloc into large classes
+        assert!(v.iter().enumerate().all(|(i, &x)| x == i as u32), "at {n}");
+    }
+    v.truncate(10);
+    v.shrink_to_fit(); // large to small
+    assert_eq!(v, (0..10).collect::<Vec<u32>>());
+}
+
+#[test]
+fn threads_allocating_large_blocks_see_their_own_data() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    std::thread::scope(|s| {
+        for t in 0..4u8 {
+            s.spawn(move || {
+                for round in 0..50usize {
+                    let n = (1 << 20) + (round % 3) * (300 << 10);
+                    let v = vec![t; n];
+                    assert!(v.iter().all(|&x| x == t), "thread {t} round {round}");
+                }
+            });
+        }
+    });
+}
