@@ -13,9 +13,11 @@
 //! Speed: each segment's four exponentials are a geometric run, so a pixel costs `2L` `exp`s,
 //! not `4L` (see `pixel`); every per-pixel loop is branch-free over contiguous arrays with
 //! four-lane partial sums and maxima, so it vectorises with whatever SIMD the target has (SSE2
-//! on any x86-64, NEON on aarch64). criterion `regress` at 640×480: 228 → 99 ms against the
-//! previous one-`exp`-per-term form, same quiet machine (`cargo bench -p dv-core --bench
-//! kernels -- regress`). The strided reads of the `[L][h][w]` cost happen
+//! on any x86-64, NEON on aarch64; with `std` on x86-64 an AVX2 copy is chosen at run time,
+//! bit-identical). criterion `regress` at 640×480: 228 → 99 ms against the previous
+//! one-`exp`-per-term form, then 99 → 86 ms with AVX2 and → 68 ms with the segment peaks in one
+//! element-wise loop and the moments taken about 0 (`cargo bench -p dv-core --features std
+//! --bench kernels -- regress`). The strided reads of the `[L][h][w]` cost happen
 //! once per cell and output row (the vertical interpolation of a tile of cells), not once per
 //! pixel.
 
@@ -71,9 +73,12 @@ struct Scratch<const L: usize> {
     args: [[f32; L]; 2],
     /// 1 where the segment rises (`Δ ≥ 0`, largest term last), else 0.
     up: [f32; L],
-    /// Segment mass `Σ_j w_j` and local first moment `Σ_j j·w_j`.
-    mass: [f32; L],
-    moment: [f32; L],
+    /// Segment mass `Σ_j w_j` and local first moment `Σ_j j·w_j` (f32 terms, kept in f64
+    /// for the sums).
+    mass: [f64; L],
+    moment: [f64; L],
+    /// Each segment's largest upsampled logit (slot `L − 1`: the larger clamped end).
+    peak: [f64; L],
     /// Position of each segment's first term, `4k + 2`.
     start: [f64; L],
 }
@@ -89,6 +94,7 @@ impl<const L: usize> Scratch<L> {
             up: [0.0; L],
             mass: [0.0; L],
             moment: [0.0; L],
+            peak: [0.0; L],
             start,
         }
     }
@@ -137,14 +143,15 @@ fn geometric_run(e: f32, r: f32) -> [f32; 4] {
 #[inline(always)]
 fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>) -> (f32, f32) {
     let n = L - 1; // segments
-                   // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger side.
-    let max = |a: f64, b: f64| if b > a { b } else { a };
-    let m = fold4(
-        n,
-        c[0].max(c[L - 1]),
-        |k| 0.875 * c[k].max(c[k + 1]) + 0.125 * c[k].min(c[k + 1]),
-        max,
-    );
+    // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger
+    // side; one element-wise loop, then a four-lane maximum.
+    for k in 0..n {
+        let (a, b) = (c[k], c[k + 1]);
+        let (near_a, near_b) = (0.875 * a + 0.125 * b, 0.125 * a + 0.875 * b);
+        s.peak[k] = if near_b > near_a { near_b } else { near_a };
+    }
+    s.peak[n] = if c[L - 1] > c[0] { c[L - 1] } else { c[0] };
+    let m = fold4(L, f64::NEG_INFINITY, |k| s.peak[k], |a, b| if b > a { b } else { a });
     // Arguments relative to the max, formed in f64, are ≤ 0 (up to rounding): each f32 `exp`
     // is accurate to an ulp or two. All arguments first, then one contiguous `exp` loop.
     for k in 0..n {
@@ -166,21 +173,15 @@ fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>) -> (f32, f32) {
         // Σ i·t_i, i = distance from the largest. Falling: the largest is at j = 0, so
         // Σ j·w_j = by_distance; rising: 3·mass − that.
         let by_distance = t1 + 2.0 * t2 + 3.0 * t3;
-        s.mass[k] = mass;
-        s.moment[k] = by_distance + s.up[k] * (3.0 * mass - 2.0 * by_distance);
+        s.mass[k] = mass as f64;
+        s.moment[k] = (by_distance + s.up[k] * (3.0 * mass - 2.0 * by_distance)) as f64;
     }
 
-    // Moments about the strongest level's position (bin k sits at 4k + 1.5): the large terms
-    // then carry small offsets, so summation error does not scale with the disparity.
-    let cmax = fold4(L, f64::NEG_INFINITY, |k| c[k], max);
-    let kmax = c.iter().position(|&v| v == cmax).unwrap_or(0);
-    let origin = 4.0 * kmax as f64 + 1.5;
+    // f64 sums of f32 terms: the first moment about 0 loses nothing that matters (~1e-14 px).
     let last = (4 * L - 2) as f64;
-    let total = 2.0 * (e_first + e_last) + sum4(n, |k| s.mass[k] as f64);
-    let first = e_first * (1.0 - 2.0 * origin)
-        + e_last * (2.0 * (last - origin) + 1.0)
-        + sum4(n, |k| s.mass[k] as f64 * (s.start[k] - origin) + s.moment[k] as f64);
-    let d = origin + first / total;
+    let total = 2.0 * (e_first + e_last) + sum4(n, |k| s.mass[k]);
+    let first = e_first + e_last * (2.0 * last + 1.0) + sum4(n, |k| s.mass[k] * s.start[k] + s.moment[k]);
+    let d = first / total;
 
     // Σ_{D<d} w·(d − D): the ends, whole segments (last term at start + 3 ≤ d), then the one
     // segment with start < d < start + 3.
@@ -188,7 +189,7 @@ fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>) -> (f32, f32) {
     let mut half = e_first * (below(0.0) + below(1.0)) + e_last * (below(last) + below(last + 1.0));
     half += sum4(n, |k| {
         let whole = if s.start[k] + 3.0 <= d { 1.0 } else { 0.0 };
-        whole * (s.mass[k] as f64 * (d - s.start[k]) - s.moment[k] as f64)
+        whole * (s.mass[k] * (d - s.start[k]) - s.moment[k])
     });
     let k = if d > 2.0 { ((d - 2.0) / 4.0) as usize } else { n }; // truncation = floor here
     if k < n && d < s.start[k] + 3.0 {

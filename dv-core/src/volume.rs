@@ -9,12 +9,21 @@
 use crate::error::{check_len, Error};
 use half::f16;
 
+/// Columns converted at once in [`build`] (a stack buffer of f32).
+const CHUNK: usize = 256;
+
 /// A scalar a volume can be stored in.
 pub trait Element: Copy + Default + Send + Sync + 'static {
     /// Rounds an f32 into the storage type.
     fn from_f32(v: f32) -> Self;
     /// Widens to f32.
     fn to_f32(self) -> f32;
+    /// Rounds a slice into the storage type (`dst.len() == src.len()`).
+    fn from_f32_slice(src: &[f32], dst: &mut [Self]) {
+        for (d, &v) in dst.iter_mut().zip(src) {
+            *d = Self::from_f32(v);
+        }
+    }
 }
 
 impl Element for f32 {
@@ -36,6 +45,10 @@ impl Element for f16 {
     #[inline]
     fn to_f32(self) -> f32 {
         f16::to_f32(self)
+    }
+    fn from_f32_slice(src: &[f32], dst: &mut [Self]) {
+        // Vector conversions (F16C / FP16 where `half` detects them), same rounding.
+        half::slice::HalfFloatSliceExt::convert_from_f32_slice(dst, src);
     }
 }
 
@@ -102,22 +115,39 @@ pub fn build<T: Element>(recipe: &Recipe, feats: &Features<'_>, levels: usize, o
     if levels == 0 {
         return Err(Error::Dimensions("levels must be non-zero"));
     }
-    out.fill(T::default());
+    // Zero only where x < l (everything else is written below).
+    for row in out.chunks_exact_mut(w).enumerate().map(|(i, r)| (i / h % levels, r)) {
+        let (l, r) = row;
+        r[..l.min(w)].fill(T::default());
+    }
     let per_group = recipe.gwc_features.checked_div(recipe.groups).unwrap_or(0);
     let channel_len = levels * plane;
+    // Rows are done in chunks of x through an f32 buffer: the products are summed over the
+    // group's features feature by feature (a loop over x that vectorises; per x the same
+    // order as before, so the same bits), then the chunk is rounded in one slice conversion.
+    let mut acc = [0.0f32; CHUNK];
     for g in 0..recipe.groups {
         let dst = &mut out[g * channel_len..][..channel_len];
         for l in 0..levels.min(w) {
             for y in 0..h {
                 let row = &mut dst[(l * h + y) * w..][..w];
-                for (x, o) in row.iter_mut().enumerate().skip(l) {
-                    // Sum then divide, as `mean` does: the reference can match exactly.
-                    let mut s = 0.0f32;
+                for x0 in (l..w).step_by(CHUNK) {
+                    let n = CHUNK.min(w - x0);
+                    let acc = &mut acc[..n];
+                    acc.fill(0.0);
                     for k in 0..per_group {
                         let base = (g * per_group + k) * plane + y * w;
-                        s += feats.gwc_left[base + x] * feats.gwc_right[base + x - l];
+                        let left = &feats.gwc_left[base + x0..][..n];
+                        let right = &feats.gwc_right[base + x0 - l..][..n];
+                        for ((a, &p), &q) in acc.iter_mut().zip(left).zip(right) {
+                            *a += p * q;
+                        }
                     }
-                    *o = T::from_f32(s / per_group as f32);
+                    // Sum then divide, as `mean` does: the reference can match exactly.
+                    for a in acc.iter_mut() {
+                        *a /= per_group as f32;
+                    }
+                    T::from_f32_slice(acc, &mut row[x0..x0 + n]);
                 }
             }
         }
@@ -133,9 +163,7 @@ pub fn build<T: Element>(recipe: &Recipe, feats: &Features<'_>, levels: usize, o
                 for y in 0..h {
                     let s = &src[k * plane + y * w..][..w];
                     let row = &mut dst[(l * h + y) * w..][..w];
-                    for x in l..w {
-                        row[x] = T::from_f32(s[x - shift]);
-                    }
+                    T::from_f32_slice(&s[l - shift..w - shift], &mut row[l..]);
                 }
             }
         }
