@@ -21,6 +21,22 @@ pub struct Pcg32 {
 
 const MULTIPLIER: u64 = 6364136223846793005;
 const INCREMENT: u64 = 1442695040888963407;
+/// Streams interleaved by [`Pcg32::fill_u32`].
+const LANES: usize = 4;
+
+/// PCG's output permutation (XSH-RR) of a state.
+#[inline(always)]
+fn output(state: u64) -> u32 {
+    let xorshifted = (((state >> 18) ^ state) >> 27) as u32;
+    let rot = (state >> 59) as u32;
+    xorshifted.rotate_right(rot)
+}
+
+/// The top 24 bits as a uniform in `[0, 1)`.
+#[inline(always)]
+fn unit(bits: u32) -> f32 {
+    (bits >> 8) as f32 * (1.0 / 16_777_216.0)
+}
 
 impl Pcg32 {
     /// A generator seeded as the PCG reference does: advance, add the seed, advance.
@@ -37,15 +53,46 @@ impl Pcg32 {
     pub fn next_u32(&mut self) -> u32 {
         let old = self.state;
         self.state = old.wrapping_mul(MULTIPLIER).wrapping_add(INCREMENT);
-        let xorshifted = (((old >> 18) ^ old) >> 27) as u32;
-        let rot = (old >> 59) as u32;
-        xorshifted.rotate_right(rot)
+        output(old)
     }
 
     /// Uniform in `[0, 1)` with 24 bits of resolution (every value exact in f32).
     #[inline]
     pub fn uniform(&mut self) -> f32 {
-        (self.next_u32() >> 8) as f32 * (1.0 / 16_777_216.0)
+        unit(self.next_u32())
+    }
+
+    /// The next `out.len()` outputs, exactly as `next_u32` in a loop would give them, made
+    /// four at a time: four states `LANES` steps apart, each advanced by the jumped LCG
+    /// `s ← A·s + C` (`A = M⁴`, `C = (1 + M + M² + M³)·I`), so four independent multiply
+    /// chains run side by side instead of one serial chain.
+    pub fn fill_u32(&mut self, out: &mut [u32]) {
+        const A: u64 = MULTIPLIER
+            .wrapping_mul(MULTIPLIER)
+            .wrapping_mul(MULTIPLIER)
+            .wrapping_mul(MULTIPLIER);
+        const C: u64 = INCREMENT.wrapping_mul(
+            1u64.wrapping_add(MULTIPLIER)
+                .wrapping_add(MULTIPLIER.wrapping_mul(MULTIPLIER))
+                .wrapping_add(MULTIPLIER.wrapping_mul(MULTIPLIER).wrapping_mul(MULTIPLIER)),
+        );
+        let mut lanes = [0u64; LANES];
+        let mut st = self.state;
+        for l in &mut lanes {
+            *l = st;
+            st = st.wrapping_mul(MULTIPLIER).wrapping_add(INCREMENT);
+        }
+        let mut groups = out.chunks_exact_mut(LANES);
+        for g in &mut groups {
+            for (o, l) in g.iter_mut().zip(&mut lanes) {
+                *o = output(*l);
+                *l = l.wrapping_mul(A).wrapping_add(C);
+            }
+        }
+        self.state = lanes[0]; // the state of the next output
+        for o in groups.into_remainder() {
+            *o = self.next_u32();
+        }
     }
 
     /// A pair of independent standard normals (Box–Muller on two uniforms in `(0, 1]`, `[0, 1)`):
@@ -112,11 +159,13 @@ impl NoiseSource for Pcg32 {
         // Same draws in the same order as one `gaussian_pair` per pair (the last pair of an
         // odd length keeps its first value), uniforms first so the transform vectorises.
         let (mut u1, mut u2) = ([0.0f32; BATCH], [0.0f32; BATCH]);
+        let mut bits = [0u32; 2 * BATCH];
         for chunk in out.chunks_mut(2 * BATCH) {
             let pairs = chunk.len().div_ceil(2);
-            for (a, b) in u1[..pairs].iter_mut().zip(&mut u2[..pairs]) {
-                *a = 1.0 - self.uniform();
-                *b = self.uniform();
+            self.fill_u32(&mut bits[..2 * pairs]);
+            for ((a, b), ab) in u1[..pairs].iter_mut().zip(&mut u2[..pairs]).zip(bits.chunks_exact(2)) {
+                *a = 1.0 - unit(ab[0]);
+                *b = unit(ab[1]);
             }
             let mut z = chunk.chunks_exact_mut(2);
             for ((p, &a), &b) in (&mut z).zip(&u1).zip(&u2) {
@@ -132,8 +181,12 @@ impl NoiseSource for Pcg32 {
     }
 
     fn fill_uniform(&mut self, out: &mut [f32]) -> Result<(), Error> {
-        for o in out {
-            *o = self.uniform();
+        let mut bits = [0u32; 2 * BATCH];
+        for chunk in out.chunks_mut(2 * BATCH) {
+            self.fill_u32(&mut bits[..chunk.len()]);
+            for (o, &b) in chunk.iter_mut().zip(&bits) {
+                *o = unit(b);
+            }
         }
         Ok(())
     }

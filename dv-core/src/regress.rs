@@ -140,11 +140,12 @@ fn geometric_run(e: f32, r: f32) -> [f32; 4] {
 /// segment's mass and moment follow in closed form. The uncertainty `Σ w·|D − d|` is
 /// `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is zero): whole segments below `d` in
 /// closed form, one straddling segment term by term.
+/// Without `U` the uncertainty is skipped (returned as 0).
 #[inline(always)]
-fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>) -> (f32, f32) {
+fn pixel<const L: usize, const U: bool>(c: &[f64; L], s: &mut Scratch<L>) -> (f32, f32) {
     let n = L - 1; // segments
-    // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger
-    // side; one element-wise loop, then a four-lane maximum.
+                   // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger
+                   // side; one element-wise loop, then a four-lane maximum.
     for k in 0..n {
         let (a, b) = (c[k], c[k + 1]);
         let (near_a, near_b) = (0.875 * a + 0.125 * b, 0.125 * a + 0.875 * b);
@@ -182,6 +183,9 @@ fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>) -> (f32, f32) {
     let total = 2.0 * (e_first + e_last) + sum4(n, |k| s.mass[k]);
     let first = e_first + e_last * (2.0 * last + 1.0) + sum4(n, |k| s.mass[k] * s.start[k] + s.moment[k]);
     let d = first / total;
+    if !U {
+        return (d as f32, 0.0);
+    }
 
     // Σ_{D<d} w·(d − D): the ends, whole segments (last term at start + 3 ≤ d), then the one
     // segment with start < d < start + 3.
@@ -213,20 +217,21 @@ pub fn regress<const L: usize>(
     disparity: &mut [f32],
     uncertainty: &mut [f32],
 ) -> Result<(), Error> {
-    regress_rows::<L>(cost, grid, Pixels::All, 0..grid.height(), disparity, uncertainty)
+    regress_rows::<L>(cost, grid, Pixels::All, 0..grid.height(), disparity, Some(uncertainty))
 }
 
 /// [`regress`] at the pixels of layout `pixels` ([`Pixels::Centres`]: the ones the ×4
 /// reduction reads), rows `out_rows` of that layout only: `disparity` and `uncertainty` hold
-/// exactly those rows (`out_rows.len() × pixels.cols(grid)`). Every pixel is computed on its
-/// own, so any layout or split into row bands (one per thread) gives bit-identical values.
+/// exactly those rows (`out_rows.len() × pixels.cols(grid)`); without `uncertainty` it is not
+/// computed (a sixth of the work). Every pixel is computed on its own, so any layout or split
+/// into row bands (one per thread) gives bit-identical values.
 pub fn regress_rows<const L: usize>(
     cost: &[f32],
     grid: Grid,
     pixels: Pixels,
     out_rows: core::ops::Range<usize>,
     disparity: &mut [f32],
-    uncertainty: &mut [f32],
+    uncertainty: Option<&mut [f32]>,
 ) -> Result<(), Error> {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if std::is_x86_feature_detected!("avx2") {
@@ -248,7 +253,7 @@ fn regress_rows_avx2<const L: usize>(
     pixels: Pixels,
     out_rows: core::ops::Range<usize>,
     disparity: &mut [f32],
-    uncertainty: &mut [f32],
+    uncertainty: Option<&mut [f32]>,
 ) -> Result<(), Error> {
     regress_rows_any::<L>(cost, grid, pixels, out_rows, disparity, uncertainty)
 }
@@ -261,7 +266,7 @@ fn regress_rows_any<const L: usize>(
     pixels: Pixels,
     out_rows: core::ops::Range<usize>,
     disparity: &mut [f32],
-    uncertainty: &mut [f32],
+    uncertainty: Option<&mut [f32]>,
 ) -> Result<(), Error> {
     if L < 2 {
         return Err(Error::Dimensions("regression needs at least 2 levels"));
@@ -269,11 +274,31 @@ fn regress_rows_any<const L: usize>(
     if out_rows.start > out_rows.end || out_rows.end > pixels.rows(grid) {
         return Err(Error::Dimensions("regression rows outside the image"));
     }
+    let n = out_rows.len() * pixels.cols(grid);
+    check_len("cost", cost.len(), L * grid.cells())?;
+    check_len("disparity", disparity.len(), n)?;
+    match uncertainty {
+        Some(u) => {
+            check_len("uncertainty", u.len(), n)?;
+            rows::<L, true>(cost, grid, pixels, out_rows, disparity, u);
+        }
+        None => rows::<L, false>(cost, grid, pixels, out_rows, disparity, &mut []),
+    }
+    Ok(())
+}
+
+/// The row loop of [`regress_rows`] (lengths checked); writes `uncertainty` only with `U`.
+#[inline(always)]
+fn rows<const L: usize, const U: bool>(
+    cost: &[f32],
+    grid: Grid,
+    pixels: Pixels,
+    out_rows: core::ops::Range<usize>,
+    disparity: &mut [f32],
+    uncertainty: &mut [f32],
+) {
     let cells = grid.cells();
     let (h, w, cols) = (grid.h(), grid.w(), pixels.cols(grid));
-    check_len("cost", cost.len(), L * cells)?;
-    check_len("disparity", disparity.len(), out_rows.len() * cols)?;
-    check_len("uncertainty", uncertainty.len(), out_rows.len() * cols)?;
     // The column is interpolated in f64: with two near-equal modes far apart the disparity
     // moves ~30 px per unit of logit difference, so f32 interpolation error would show.
     let mut col = [0.0f64; L];
@@ -302,12 +327,13 @@ fn regress_rows_any<const L: usize>(
             for ((v, &p), &q) in col.iter_mut().zip(a).zip(b) {
                 *v = p + fx * (q - p);
             }
-            let (d, u) = pixel(&col, &mut scratch);
+            let (d, u) = pixel::<L, U>(&col, &mut scratch);
             disparity[row * cols + c] = d;
-            uncertainty[row * cols + c] = u;
+            if U {
+                uncertainty[row * cols + c] = u;
+            }
         }
     }
-    Ok(())
 }
 
 /// The maximum disparity (pixels, exclusive) that `L` levels cover.

@@ -26,8 +26,8 @@ pub trait Aggregator {
     /// The DiffuVolume network's cost on `V ⊙ W`; `filter` is `W`, `[L][h][w]`, broadcast over
     /// channels. An implementation may form the product itself or hand both to its graph.
     fn filtered(&mut self, volume: &VolumeView<'_>, filter: &[f32], cost: &mut [f32]) -> Result<(), Self::Error>;
-    /// The fused regression of a cost into disparity and uncertainty at the pixels of layout
-    /// `pixels` (DESIGN §3), run after every pass. The default is [`regress::regress_rows`] over
+    /// The fused regression of a cost into disparity and (when asked) uncertainty at the
+    /// pixels of layout `pixels` (DESIGN §3), run after every pass. The default is [`regress::regress_rows`] over
     /// all rows on the calling thread; an implementation with threads can split the rows.
     fn regress<const L: usize>(
         &mut self,
@@ -35,7 +35,7 @@ pub trait Aggregator {
         grid: Grid,
         pixels: Pixels,
         disparity: &mut [f32],
-        uncertainty: &mut [f32],
+        uncertainty: Option<&mut [f32]>,
     ) -> Result<(), Error> {
         regress::regress_rows::<L>(cost, grid, pixels, 0..pixels.rows(grid), disparity, uncertainty)
     }
@@ -70,7 +70,8 @@ pub struct Sampler<'b, const L: usize> {
 }
 
 fn finite(what: &'static str, v: &[f32]) -> Result<(), Error> {
-    if v.iter().all(|x| x.is_finite()) {
+    // A branch-free AND over each block vectorises; `all` alone stops per element.
+    if v.chunks(1024).all(|b| b.iter().fold(true, |ok, x| ok & x.is_finite())) {
         Ok(())
     } else {
         Err(Error::NonFinite(what))
@@ -144,7 +145,8 @@ impl<'b, const L: usize> Sampler<'b, L> {
         if has_base {
             agg.base(volume, ws.cost).map_err(SampleError::Aggregator)?;
             finite("base cost", ws.cost)?;
-            agg.regress::<L>(ws.cost, grid, Pixels::All, ws.base, ws.uncertainty)?;
+            // The base's uncertainty feeds nothing (renewal tests each step's own).
+            agg.regress::<L>(ws.cost, grid, Pixels::All, ws.base, None)?;
             twohot::reduce(
                 Map::all("base disparity", ws.base, grid)?,
                 grid,
@@ -172,7 +174,7 @@ impl<'b, const L: usize> Sampler<'b, L> {
             let pixels = if full { Pixels::All } else { Pixels::Centres };
             let n = pixels.len(grid);
             let (d, u) = (&mut ws.step_disparity[..n], &mut ws.uncertainty[..n]);
-            agg.regress::<L>(ws.cost, grid, pixels, d, u)?;
+            agg.regress::<L>(ws.cost, grid, pixels, d, Some(u))?;
             let d = Map::new("step disparity", &ws.step_disparity[..n], pixels, grid)?;
             if let Some(r) = &cfg.renewal {
                 let u = Map::new("uncertainty", &ws.uncertainty[..n], pixels, grid)?;

@@ -81,3 +81,20 @@ fn uniforms_are_in_range_and_flat() {
     let expect = u.len() / 16; // 65 536 ± 256 (1 σ)
     assert!(bins.iter().all(|&b| b.abs_diff(expect) < 1500), "{bins:?}");
 }
+
+#[test]
+fn four_lane_stream_is_the_serial_stream() {
+    for n in [0usize, 1, 3, 4, 5, 255, 1000] {
+        let (mut a, mut b) = (Pcg32::new(11), Pcg32::new(11));
+        let mut fast = vec![0u32; n];
+        a.fill_u32(&mut fast);
+        let serial: Vec<u32> = (0..n).map(|_| b.next_u32()).collect();
+        assert_eq!(fast, serial, "n = {n}");
+        assert_eq!(a.next_u32(), b.next_u32(), "state after {n}");
+    }
+    // Uniform fills agree with one `uniform()` per value.
+    let (mut a, mut b) = (Pcg32::new(5), Pcg32::new(5));
+    let mut u = vec![0.0f32; 777];
+    a.fill_uniform(&mut u).unwrap();
+    assert!(u.iter().all(|&v| v.to_bits() == b.uniform().to_bits()));
+}

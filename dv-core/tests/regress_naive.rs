@@ -118,15 +118,23 @@ fn row_bands_are_bit_identical() {
     let (mut bd, mut bu) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
     for rows in [0..7, 7..8, 8..20] {
         let span = rows.start * width..rows.end * width;
-        regress::regress_rows::<L>(&cost, grid, Pixels::All, rows, &mut bd[span.clone()], &mut bu[span]).unwrap();
+        regress::regress_rows::<L>(
+            &cost,
+            grid,
+            Pixels::All,
+            rows,
+            &mut bd[span.clone()],
+            Some(&mut bu[span]),
+        )
+        .unwrap();
     }
     assert!(d.iter().zip(&bd).all(|(a, b)| a.to_bits() == b.to_bits()));
     assert!(u.iter().zip(&bu).all(|(a, b)| a.to_bits() == b.to_bits()));
     let mut one = vec![0.0; width];
     let mut two = vec![0.0; width];
-    assert!(regress::regress_rows::<L>(&cost, grid, Pixels::All, 20..21, &mut one, &mut two).is_err());
-    assert!(regress::regress_rows::<L>(&cost, grid, Pixels::All, 0..2, &mut one, &mut two).is_err());
-    assert!(regress::regress_rows::<L>(&cost, grid, Pixels::Centres, 10..11, &mut one, &mut two).is_err());
+    assert!(regress::regress_rows::<L>(&cost, grid, Pixels::All, 20..21, &mut one, Some(&mut two)).is_err());
+    assert!(regress::regress_rows::<L>(&cost, grid, Pixels::All, 0..2, &mut one, Some(&mut two)).is_err());
+    assert!(regress::regress_rows::<L>(&cost, grid, Pixels::Centres, 10..11, &mut one, Some(&mut two)).is_err());
 }
 
 /// The centre layout (what the sampler computes for steps nothing integrates) holds exactly
@@ -145,8 +153,12 @@ fn centres_are_the_full_maps_pixels() {
     let (mut cd, mut cu) = (vec![0.0; c.len(grid)], vec![0.0; c.len(grid)]);
     for band in [0..3, 3..8] {
         let span = band.start * cols..band.end * cols;
-        regress::regress_rows::<L>(&cost, grid, c, band, &mut cd[span.clone()], &mut cu[span]).unwrap();
+        regress::regress_rows::<L>(&cost, grid, c, band, &mut cd[span.clone()], Some(&mut cu[span])).unwrap();
     }
+    // Without uncertainty: the same disparities.
+    let mut cd2 = vec![0.0; c.len(grid)];
+    regress::regress_rows::<L>(&cost, grid, c, 0..rows, &mut cd2, None).unwrap();
+    assert!(cd.iter().zip(&cd2).all(|(a, b)| a.to_bits() == b.to_bits()));
     let full = Map::all("d", &d, grid).unwrap();
     let centres = Map::new("d", &cd, c, grid).unwrap();
     for (y, x) in (0..rows).flat_map(|y| (0..cols).map(move |x| (y, x))) {

@@ -280,6 +280,8 @@ impl dv_core::Aggregator for Split {
 struct Recording<A> {
     inner: A,
     layouts: Vec<Pixels>,
+    /// Whether each regression was asked for its uncertainty.
+    uncertainty: Vec<bool>,
 }
 
 impl<A: dv_core::Aggregator> dv_core::Aggregator for Recording<A> {
@@ -296,9 +298,10 @@ impl<A: dv_core::Aggregator> dv_core::Aggregator for Recording<A> {
         grid: Grid,
         pixels: Pixels,
         d: &mut [f32],
-        u: &mut [f32],
+        u: Option<&mut [f32]>,
     ) -> Result<(), dv_core::Error> {
         self.layouts.push(pixels);
+        self.uncertainty.push(u.is_some());
         dv_core::regress::regress_rows::<N>(cost, grid, pixels, 0..pixels.rows(grid), d, u)
     }
 }
@@ -327,6 +330,7 @@ fn centre_only_steps_change_no_bit() {
             let mut agg = Recording {
                 inner: Split(toy),
                 layouts: Vec::new(),
+                uncertainty: Vec::new(),
             };
             let mut slab = vec![0.0; Workspace::<L>::len(frame.grid, &config)];
             let mut ws = Workspace::<L>::new(frame.grid, &config, &mut slab).unwrap();
@@ -339,10 +343,14 @@ fn centre_only_steps_change_no_bit() {
             .unwrap();
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             let out = [ws.disparity(), ws.uncertainty(), ws.base_disparity(), ws.reliable()].map(bits);
-            (out, agg.layouts)
+            (out, agg.layouts, agg.uncertainty)
         };
-        let ((fast, layouts), (observed, every)) = (go(false), go(true));
+        let ((fast, layouts, with_u), (observed, every, _)) = (go(false), go(true));
         assert_eq!(layouts, want, "{preset}: layouts");
+        // The base's uncertainty feeds nothing; every step's does (renewal, the output).
+        let has_base = config.needs_base();
+        let want_u: Vec<bool> = (0..want.len()).map(|i| !(has_base && i == 0)).collect();
+        assert_eq!(with_u, want_u, "{preset}: uncertainty requests");
         assert!(every.iter().all(|&p| p == All), "{preset}: observed run");
         assert_eq!(fast, observed, "{preset}: outputs differ");
         let reliable = &fast[3];

@@ -193,7 +193,7 @@ impl Aggregator for Graphs<'_> {
         grid: Grid,
         pixels: Pixels,
         disparity: &mut [f32],
-        uncertainty: &mut [f32],
+        uncertainty: Option<&mut [f32]>,
     ) -> std::result::Result<(), dv_core::Error> {
         regress_bands::<L>(self.threads, cost, grid, pixels, disparity, uncertainty)
     }
@@ -208,22 +208,23 @@ fn regress_bands<const L: usize>(
     grid: Grid,
     pixels: Pixels,
     disparity: &mut [f32],
-    uncertainty: &mut [f32],
+    uncertainty: Option<&mut [f32]>,
 ) -> std::result::Result<(), dv_core::Error> {
     let (height, width) = (pixels.rows(grid), pixels.cols(grid));
     let bands = threads.clamp(1, height);
-    let all = 0..height;
-    if bands == 1 || disparity.len() != height * width || uncertainty.len() != height * width {
+    let whole = |len: usize| len == height * width;
+    if bands == 1 || !whole(disparity.len()) || !uncertainty.as_ref().is_none_or(|u| whole(u.len())) {
         // One band (or wrong lengths, which this call reports).
-        return dv_core::regress::regress_rows::<L>(cost, grid, pixels, all, disparity, uncertainty);
+        return dv_core::regress::regress_rows::<L>(cost, grid, pixels, 0..height, disparity, uncertainty);
     }
     let band = height.div_ceil(bands) * width;
+    let mut u_bands = uncertainty.map(|u| u.chunks_mut(band));
     std::thread::scope(|s| {
         let jobs: Vec<_> = disparity
             .chunks_mut(band)
-            .zip(uncertainty.chunks_mut(band))
             .enumerate()
-            .map(|(i, (d, u))| {
+            .map(|(i, d)| {
+                let u = u_bands.as_mut().and_then(Iterator::next);
                 let first = i * band / width;
                 let rows = first..first + d.len() / width;
                 s.spawn(move || dv_core::regress::regress_rows::<L>(cost, grid, pixels, rows, d, u))
@@ -488,7 +489,7 @@ impl Pipeline {
         graphs.base(&view, &mut cost)?;
         timings.base = graphs.base_time;
         let (mut d, mut u) = (vec![0.0f32; f.pw * f.ph], vec![0.0f32; f.pw * f.ph]);
-        graphs.regress::<LEVELS>(&cost, f.grid, Pixels::All, &mut d, &mut u)?;
+        graphs.regress::<LEVELS>(&cost, f.grid, Pixels::All, &mut d, Some(&mut u))?;
         timings.sampler = t0.elapsed();
         let disparity = f.crop(&d);
         Ok(Output {
