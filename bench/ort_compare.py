@@ -70,6 +70,7 @@ def main() -> None:
     p.add_argument("--threads", default="1,2")
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--json", help="also write the rows here")
+    p.add_argument("--retain", type=int, default=0, help="dv's --retain budget (MB) for the tract side")
     a = p.parse_args()
     w, h = (int(v) for v in a.size.lower().split("x"))
     pw, ph = -(-w // 16) * 16, -(-h // 16) * 16  # the pad multiple of the shipped bundle
@@ -81,7 +82,7 @@ def main() -> None:
     rows = []
     print(f"{'graph':<8} {'thr':>3} {'tract ms':>10} {'ort ms':>10} {'tract/ort':>10}")
     for t in (int(v) for v in a.threads.split(",")):
-        cmd = [a.dv, "bench", "--size", a.size, "--runs", str(a.runs), "--precisions", "f32", "--thread-counts", str(t), "--model", a.bundle, "--json"]
+        cmd = [a.dv, "bench", "--size", a.size, "--runs", str(a.runs), "--precisions", "f32", "--thread-counts", str(t), "--model", a.bundle, "--retain", str(a.retain), "--json"]
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:
             sys.exit(f"dv bench failed: {out.stderr.strip()}")

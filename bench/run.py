@@ -195,7 +195,7 @@ def gflop(w: int, h: int) -> dict:
 
 def dv_bench(a, size: str, precisions: list[str]) -> list[dict]:
     cmd = [a.dv, "bench", "--size", size, "--runs", str(a.runs), "--precisions", ",".join(precisions)]
-    cmd += ["--thread-counts", ",".join(map(str, a.threads)), "--json"]
+    cmd += ["--thread-counts", ",".join(map(str, a.threads)), "--retain", str(a.retain), "--json"]
     out = subprocess.run(cmd, capture_output=True, text=True)
     if out.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed: {out.stderr.strip()}")
@@ -394,6 +394,7 @@ def main() -> None:
     p.add_argument("--precisions", default="f32,int8")
     p.add_argument("--threads", default="1,2")
     p.add_argument("--runs", type=int, default=3)
+    p.add_argument("--retain", type=int, default=0, help="dv's --retain budget (MB) for the speed runs")
     p.add_argument("--skip-speed", action="store_true")
     a = p.parse_args()
     a.sizes, a.int8_sizes = a.sizes.split(","), a.int8_sizes.split(",")

@@ -112,6 +112,7 @@ fn child(a: &BenchArgs) -> Result<ExitCode> {
         "pass_ms": stage(&|t| t.passes.iter().map(|d| ms(*d)).sum::<f64>() / t.passes.len().max(1) as f64),
         "outside_graphs_ms": stage(&|t| ms(t.outside_graphs())),
         "sampler_outside_ms": stage(&|t| ms(t.sampler_outside())),
+        "regress_ms": stage(&|t| ms(t.regress)),
         "frame_ms": stage(&|t| ms(t.total)),
         "peak_rss_mb": peak_rss_mb(),
     });
@@ -143,8 +144,8 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
             std::thread::available_parallelism().map_or(0, |n| n.get())
         );
         println!(
-            "{:<6} {:>3} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9} {:>8}",
-            "prec", "thr", "encoder", "volume", "base", "pass", "outside", "frame", "plan", "RSS/MB"
+            "{:<6} {:>3} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9} {:>8}",
+            "prec", "thr", "encoder", "volume", "base", "pass", "regress", "outside", "frame", "plan", "RSS/MB"
         );
     }
     for &prec in &precisions {
@@ -195,13 +196,14 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
             if !a.json {
                 let f = |k: &str| v[k].as_f64().map_or("-".to_string(), |x| format!("{x:.1}"));
                 println!(
-                    "{:<6} {:>3} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9} {:>8}",
+                    "{:<6} {:>3} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9} {:>8}",
                     prec.name(),
                     t,
                     f("encoder_ms"),
                     f("volume_ms"),
                     f("base_ms"),
                     f("pass_ms"),
+                    f("regress_ms"),
                     f("outside_graphs_ms"),
                     f("frame_ms"),
                     f("plan_ms"),
@@ -214,7 +216,10 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({ "results": rows }))?);
     } else {
-        println!("times in ms; pass = one DiffuVolume aggregator run; outside = everything but graph runs");
+        println!(
+            "times in ms; pass = one DiffuVolume aggregator run; regress = all of the frame's \
+             regressions; outside = everything but graph runs"
+        );
     }
     if rows.is_empty() {
         bail!("every benchmark setting failed");

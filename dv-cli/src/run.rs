@@ -40,9 +40,10 @@ pub struct ModelArgs {
     /// Refuse frames that need more working memory than this (MB)
     #[arg(long, default_value_t = 1024, value_name = "MB")]
     pub memory_limit: usize,
-    /// Keep up to this many MB of freed large buffers for the next frame's identical tensors:
-    /// faster frames, more resident memory (dv-cli/README.md, "Allocator"); 0 turns it off
-    #[arg(long, default_value_t = 1024, value_name = "MB")]
+    /// Keep up to this many MB of freed large buffers for the next pass's identical tensors:
+    /// faster, but resident (dv-cli/README.md, "Allocator"; 1024 makes a 640x480 frame ~20 %
+    /// faster for ~190 MB more RSS); 0 = off
+    #[arg(long, default_value_t = 0, value_name = "MB")]
     pub retain: usize,
     /// Fail unless the model covers disparities up to this many pixels
     #[arg(long, value_name = "PX")]

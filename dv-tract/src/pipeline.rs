@@ -74,6 +74,8 @@ pub struct Timings {
     pub base: Duration,
     /// Each filtered aggregator graph run.
     pub passes: Vec<Duration>,
+    /// All fused regressions of the frame (dv-core, on `threads` threads).
+    pub regress: Duration,
     /// The whole sampler (graph runs included).
     pub sampler: Duration,
     /// The whole frame.
@@ -140,6 +142,7 @@ struct Graphs<'p> {
     shape: [usize; 5],
     base_time: Duration,
     passes: Vec<Duration>,
+    regress_time: Duration,
 }
 
 impl Graphs<'_> {
@@ -195,7 +198,10 @@ impl Aggregator for Graphs<'_> {
         disparity: &mut [f32],
         uncertainty: Option<&mut [f32]>,
     ) -> std::result::Result<(), dv_core::Error> {
-        regress_bands::<L>(self.threads, cost, grid, pixels, disparity, uncertainty)
+        let t0 = Instant::now();
+        let r = regress_bands::<L>(self.threads, cost, grid, pixels, disparity, uncertainty);
+        self.regress_time += t0.elapsed();
+        r
     }
 }
 
@@ -433,6 +439,7 @@ impl Pipeline {
             shape: [1, channels, LEVELS, grid.h(), grid.w()],
             base_time: Duration::ZERO,
             passes: Vec::new(),
+            regress_time: Duration::ZERO,
         }
     }
 
@@ -490,6 +497,7 @@ impl Pipeline {
         timings.base = graphs.base_time;
         let (mut d, mut u) = (vec![0.0f32; f.pw * f.ph], vec![0.0f32; f.pw * f.ph]);
         graphs.regress::<LEVELS>(&cost, f.grid, Pixels::All, &mut d, Some(&mut u))?;
+        timings.regress = graphs.regress_time;
         timings.sampler = t0.elapsed();
         let disparity = f.crop(&d);
         Ok(Output {
@@ -557,6 +565,7 @@ impl Pipeline {
         timings.sampler = t0.elapsed();
         timings.base = graphs.base_time;
         timings.passes = graphs.passes;
+        timings.regress = graphs.regress_time;
         Ok(Output {
             width: f.crop.0,
             height: f.crop.1,

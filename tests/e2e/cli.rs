@@ -390,9 +390,22 @@ fn bench_reports_every_stage() {
     let rows = v["results"].as_array().unwrap();
     assert_eq!(rows.len(), 2);
     for r in rows {
-        for k in ["encoder_ms", "volume_ms", "base_ms", "pass_ms", "frame_ms"] {
+        for k in [
+            "encoder_ms",
+            "volume_ms",
+            "base_ms",
+            "pass_ms",
+            "regress_ms",
+            "frame_ms",
+        ] {
             assert!(r[k].as_f64().unwrap() > 0.0, "{k} in {r}");
         }
+        // The regressions are part of the sampler's time outside its graph runs.
+        let (regress, sampler_outside) = (
+            r["regress_ms"].as_f64().unwrap(),
+            r["sampler_outside_ms"].as_f64().unwrap(),
+        );
+        assert!(regress <= sampler_outside + 1e-3, "{r}");
         assert_eq!(r["passes"], default_preset().config().steps);
         assert!(r["peak_rss_mb"].as_f64().unwrap() > 1.0);
     }
