@@ -49,7 +49,7 @@ struct Cache {
 /// The size class of a large request: rounded up to `m·2^(e−2)` with `m ∈ {4, 5, 6, 7}`
 /// (quarter octaves), so a block fits every request of its class.
 fn class(size: usize) -> usize {
-    let e = usize::BITS - 1 - size.leading_zeros(); // 2^e ≤ size < 2^(e+1), e ≥ 18 here
+    let e = usize::BITS - 1 - size.leading_zeros(); // 2^e ≤ size < 2^(e+1), e ≥ 16 here
     let step = 1usize << (e - 2);
     size.div_ceil(step) * step
 }
@@ -192,8 +192,10 @@ unsafe impl<A: GlobalAlloc> GlobalAlloc for RetainLarge<A> {
         }
         // SAFETY: the caller guarantees `new_size` rounded to `layout.align()` is valid.
         let new_layout = unsafe { Layout::from_size_align_unchecked(new_size, layout.align()) };
-        if Self::rounded(layout) == Self::rounded(new_layout) {
-            return ptr; // same class: the block already fits
+        if let (Some(old), Some(new)) = (Self::rounded(layout), Self::rounded(new_layout)) {
+            if old == new {
+                return ptr; // same class: the block already fits
+            }
         }
         // A new block (maybe retained), copy, free the old one here.
         // SAFETY: a valid non-zero layout (GlobalAlloc::realloc's contract).
