@@ -140,9 +140,10 @@ fn geometric_run(e: f32, r: f32) -> [f32; 4] {
 /// segment's mass and moment follow in closed form. The uncertainty `Σ w·|D − d|` is
 /// `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is zero): whole segments below `d` in
 /// closed form, one straddling segment term by term.
-/// Without `U` the uncertainty is skipped (returned as 0).
+/// Without `with_u` the uncertainty is skipped (returned as 0); a run-time flag, not a
+/// const parameter, so the (large, inlined) row loop exists once in the binary.
 #[inline(always)]
-fn pixel<const L: usize, const U: bool>(c: &[f64; L], s: &mut Scratch<L>) -> (f32, f32) {
+fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>, with_u: bool) -> (f32, f32) {
     let n = L - 1; // segments
                    // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger
                    // side; one element-wise loop, then a four-lane maximum.
@@ -183,7 +184,7 @@ fn pixel<const L: usize, const U: bool>(c: &[f64; L], s: &mut Scratch<L>) -> (f3
     let total = 2.0 * (e_first + e_last) + sum4(n, |k| s.mass[k]);
     let first = e_first + e_last * (2.0 * last + 1.0) + sum4(n, |k| s.mass[k] * s.start[k] + s.moment[k]);
     let d = first / total;
-    if !U {
+    if !with_u {
         return (d as f32, 0.0);
     }
 
@@ -280,22 +281,23 @@ fn regress_rows_any<const L: usize>(
     match uncertainty {
         Some(u) => {
             check_len("uncertainty", u.len(), n)?;
-            rows::<L, true>(cost, grid, pixels, out_rows, disparity, u);
+            rows::<L>(cost, grid, pixels, out_rows, disparity, u, true);
         }
-        None => rows::<L, false>(cost, grid, pixels, out_rows, disparity, &mut []),
+        None => rows::<L>(cost, grid, pixels, out_rows, disparity, &mut [], false),
     }
     Ok(())
 }
 
-/// The row loop of [`regress_rows`] (lengths checked); writes `uncertainty` only with `U`.
+/// The row loop of [`regress_rows`] (lengths checked); writes `uncertainty` only `with_u`.
 #[inline(always)]
-fn rows<const L: usize, const U: bool>(
+fn rows<const L: usize>(
     cost: &[f32],
     grid: Grid,
     pixels: Pixels,
     out_rows: core::ops::Range<usize>,
     disparity: &mut [f32],
     uncertainty: &mut [f32],
+    with_u: bool,
 ) {
     let cells = grid.cells();
     let (h, w, cols) = (grid.h(), grid.w(), pixels.cols(grid));
@@ -327,9 +329,9 @@ fn rows<const L: usize, const U: bool>(
             for ((v, &p), &q) in col.iter_mut().zip(a).zip(b) {
                 *v = p + fx * (q - p);
             }
-            let (d, u) = pixel::<L, U>(&col, &mut scratch);
+            let (d, u) = pixel::<L>(&col, &mut scratch, with_u);
             disparity[row * cols + c] = d;
-            if U {
+            if with_u {
                 uncertainty[row * cols + c] = u;
             }
         }
