@@ -234,41 +234,6 @@ pub fn regress_rows<const L: usize>(
     disparity: &mut [f32],
     uncertainty: Option<&mut [f32]>,
 ) -> Result<(), Error> {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, the only feature `regress_rows_avx2` enables.
-        #[allow(unsafe_code)]
-        return unsafe { regress_rows_avx2::<L>(cost, grid, pixels, out_rows, disparity, uncertainty) };
-    }
-    regress_rows_any::<L>(cost, grid, pixels, out_rows, disparity, uncertainty)
-}
-
-/// [`regress_rows`] compiled for AVX2 (chosen at run time with `std` on x86-64): twice the
-/// lanes of the SSE2 baseline. No FMA and no reassociation, so every value is bit-identical
-/// to the baseline's.
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "avx2")]
-fn regress_rows_avx2<const L: usize>(
-    cost: &[f32],
-    grid: Grid,
-    pixels: Pixels,
-    out_rows: core::ops::Range<usize>,
-    disparity: &mut [f32],
-    uncertainty: Option<&mut [f32]>,
-) -> Result<(), Error> {
-    regress_rows_any::<L>(cost, grid, pixels, out_rows, disparity, uncertainty)
-}
-
-/// The regression for whatever instruction set the caller was compiled for (inlined into it).
-#[inline(always)]
-fn regress_rows_any<const L: usize>(
-    cost: &[f32],
-    grid: Grid,
-    pixels: Pixels,
-    out_rows: core::ops::Range<usize>,
-    disparity: &mut [f32],
-    uncertainty: Option<&mut [f32]>,
-) -> Result<(), Error> {
     if L < 2 {
         return Err(Error::Dimensions("regression needs at least 2 levels"));
     }
@@ -278,27 +243,63 @@ fn regress_rows_any<const L: usize>(
     let n = out_rows.len() * pixels.cols(grid);
     check_len("cost", cost.len(), L * grid.cells())?;
     check_len("disparity", disparity.len(), n)?;
-    match uncertainty {
-        Some(u) => {
-            check_len("uncertainty", u.len(), n)?;
-            rows::<L>(cost, grid, pixels, out_rows, disparity, u, true);
-        }
-        None => rows::<L>(cost, grid, pixels, out_rows, disparity, &mut [], false),
+    if let Some(u) = &uncertainty {
+        check_len("uncertainty", u.len(), n)?;
     }
+    let job = Job {
+        cost,
+        grid,
+        pixels,
+        out_rows,
+        disparity,
+        uncertainty,
+    };
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, the only feature `rows_avx2` enables.
+        #[allow(unsafe_code)]
+        unsafe {
+            rows_avx2::<L>(job)
+        };
+        return Ok(());
+    }
+    rows::<L>(job);
     Ok(())
 }
 
-/// The row loop of [`regress_rows`] (lengths checked); writes `uncertainty` only `with_u`.
-#[inline(always)]
-fn rows<const L: usize>(
-    cost: &[f32],
+/// A regression with its lengths checked: what the row loop reads and writes.
+struct Job<'a> {
+    cost: &'a [f32],
     grid: Grid,
     pixels: Pixels,
     out_rows: core::ops::Range<usize>,
-    disparity: &mut [f32],
-    uncertainty: &mut [f32],
-    with_u: bool,
-) {
+    disparity: &'a mut [f32],
+    uncertainty: Option<&'a mut [f32]>,
+}
+
+/// [`rows`] compiled for AVX2 (chosen at run time with `std` on x86-64): twice the lanes of
+/// the SSE2 baseline. No FMA and no reassociation, so every value is bit-identical to the
+/// baseline's.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+fn rows_avx2<const L: usize>(job: Job<'_>) {
+    rows::<L>(job)
+}
+
+/// The row loop of [`regress_rows`], for whatever instruction set the caller was compiled for
+/// (inlined into it); writes the uncertainty only when asked for it.
+#[inline(always)]
+fn rows<const L: usize>(job: Job<'_>) {
+    let Job {
+        cost,
+        grid,
+        pixels,
+        out_rows,
+        disparity,
+        uncertainty,
+    } = job;
+    let with_u = uncertainty.is_some();
+    let uncertainty = uncertainty.unwrap_or_default();
     let cells = grid.cells();
     let (h, w, cols) = (grid.h(), grid.w(), pixels.cols(grid));
     // The column is interpolated in f64: with two near-equal modes far apart the disparity

@@ -104,16 +104,21 @@ fn extreme_logits_stay_finite_and_exact() {
     assert!(d.iter().all(|&v| (v - 95.5).abs() < 1e-4));
 }
 
+/// An `h × w` grid, a cost uniform in `±scale` from `seed`, and its full regression.
+fn random_frame(h: usize, w: usize, seed: u64, scale: f32) -> (Grid, Vec<f32>, Vec<f32>, Vec<f32>) {
+    let grid = Grid::new(h, w).unwrap();
+    let mut rng = dv_core::Pcg32::new(seed);
+    let cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
+    let (mut d, mut u) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
+    regress::regress::<L>(&cost, grid, &mut d, &mut u).unwrap();
+    (grid, cost, d, u)
+}
+
 /// Row bands (how `dv-tract` splits the regression across threads) give the whole frame's
 /// result bit for bit, and bands outside the image are refused.
 #[test]
 fn row_bands_are_bit_identical() {
-    let (h, w) = (5, 3);
-    let grid = Grid::new(h, w).unwrap();
-    let mut rng = dv_core::Pcg32::new(7);
-    let cost: Vec<f32> = (0..L * h * w).map(|_| 6.0 * (2.0 * rng.uniform() - 1.0)).collect();
-    let (mut d, mut u) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
-    regress::regress::<L>(&cost, grid, &mut d, &mut u).unwrap();
+    let (grid, cost, d, u) = random_frame(5, 3, 7, 6.0);
     let width = grid.width();
     let (mut bd, mut bu) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
     for rows in [0..7, 7..8, 8..20] {
@@ -141,12 +146,8 @@ fn row_bands_are_bit_identical() {
 /// the full map's pixels at rows and columns `4i+1, 4i+2`, bit for bit, whole or in bands.
 #[test]
 fn centres_are_the_full_maps_pixels() {
-    let (h, w) = (4, 5);
-    let grid = Grid::new(h, w).unwrap();
-    let mut rng = dv_core::Pcg32::new(11);
-    let cost: Vec<f32> = (0..L * h * w).map(|_| 8.0 * (2.0 * rng.uniform() - 1.0)).collect();
-    let (mut d, mut u) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
-    regress::regress::<L>(&cost, grid, &mut d, &mut u).unwrap();
+    let (grid, cost, d, u) = random_frame(4, 5, 11, 8.0);
+    let (h, w) = (grid.h(), grid.w());
     let c = Pixels::Centres;
     let (rows, cols) = (c.rows(grid), c.cols(grid));
     assert_eq!((rows, cols), (2 * h, 2 * w));

@@ -190,6 +190,9 @@ impl Aggregator for Graphs<'_> {
         Ok(())
     }
 
+    /// The fused regression split into one band of rows per thread (`Options::threads`; the
+    /// graph runs use the same count). Pixels are independent, so the result is bit-identical
+    /// to one band.
     fn regress<const L: usize>(
         &mut self,
         cost: &[f32],
@@ -199,47 +202,34 @@ impl Aggregator for Graphs<'_> {
         uncertainty: Option<&mut [f32]>,
     ) -> std::result::Result<(), dv_core::Error> {
         let t0 = Instant::now();
-        let r = regress_bands::<L>(self.threads, cost, grid, pixels, disparity, uncertainty);
+        let (height, width) = (pixels.rows(grid), pixels.cols(grid));
+        let bands = self.threads.clamp(1, height);
+        let whole = |len: usize| len == height * width;
+        let r = if bands == 1 || !whole(disparity.len()) || !uncertainty.as_ref().is_none_or(|u| whole(u.len())) {
+            // One band (or wrong lengths, which this call reports).
+            dv_core::regress::regress_rows::<L>(cost, grid, pixels, 0..height, disparity, uncertainty)
+        } else {
+            let band = height.div_ceil(bands) * width;
+            let mut u_bands = uncertainty.map(|u| u.chunks_mut(band));
+            std::thread::scope(|s| {
+                let jobs: Vec<_> = disparity
+                    .chunks_mut(band)
+                    .enumerate()
+                    .map(|(i, d)| {
+                        let u = u_bands.as_mut().and_then(Iterator::next);
+                        let first = i * band / width;
+                        let rows = first..first + d.len() / width;
+                        s.spawn(move || dv_core::regress::regress_rows::<L>(cost, grid, pixels, rows, d, u))
+                    })
+                    .collect();
+                // A panic in a band is a bug in dv-core: pass it on rather than hide it.
+                jobs.into_iter()
+                    .try_for_each(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+            })
+        };
         self.regress_time += t0.elapsed();
         r
     }
-}
-
-/// The fused regression split into one band of rows per thread (`Options::threads`; the
-/// graph runs use the same count). Pixels are independent, so the result is bit-identical to
-/// one band.
-fn regress_bands<const L: usize>(
-    threads: usize,
-    cost: &[f32],
-    grid: Grid,
-    pixels: Pixels,
-    disparity: &mut [f32],
-    uncertainty: Option<&mut [f32]>,
-) -> std::result::Result<(), dv_core::Error> {
-    let (height, width) = (pixels.rows(grid), pixels.cols(grid));
-    let bands = threads.clamp(1, height);
-    let whole = |len: usize| len == height * width;
-    if bands == 1 || !whole(disparity.len()) || !uncertainty.as_ref().is_none_or(|u| whole(u.len())) {
-        // One band (or wrong lengths, which this call reports).
-        return dv_core::regress::regress_rows::<L>(cost, grid, pixels, 0..height, disparity, uncertainty);
-    }
-    let band = height.div_ceil(bands) * width;
-    let mut u_bands = uncertainty.map(|u| u.chunks_mut(band));
-    std::thread::scope(|s| {
-        let jobs: Vec<_> = disparity
-            .chunks_mut(band)
-            .enumerate()
-            .map(|(i, d)| {
-                let u = u_bands.as_mut().and_then(Iterator::next);
-                let first = i * band / width;
-                let rows = first..first + d.len() / width;
-                s.spawn(move || dv_core::regress::regress_rows::<L>(cost, grid, pixels, rows, d, u))
-            })
-            .collect();
-        // A panic in a band is a bug in dv-core: pass it on rather than hide it.
-        jobs.into_iter()
-            .try_for_each(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
-    })
 }
 
 /// The graphs' input shapes for `channels`: the images `[1,3,H,W]`, the volume
