@@ -113,6 +113,7 @@ fn child(a: &BenchArgs) -> Result<ExitCode> {
         "outside_graphs_ms": stage(&|t| ms(t.outside_graphs())),
         "sampler_outside_ms": stage(&|t| ms(t.sampler_outside())),
         "regress_ms": stage(&|t| ms(t.regress)),
+        "head_ms": stage(&|t| ms(t.head)),
         "frame_ms": stage(&|t| ms(t.total)),
         "peak_rss_mb": peak_rss_mb(),
     });
@@ -168,6 +169,9 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
                 "--retain",
                 &a.model.retain.to_string(),
             ]);
+            if a.model.head_in_graph {
+                cmd.arg("--head-in-graph");
+            }
             if let Some(m) = &a.model.model {
                 cmd.arg("--model").arg(m);
             }

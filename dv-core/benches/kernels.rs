@@ -5,7 +5,7 @@
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use dv_core::ddim::{EpsCoef, StepCoef};
 use dv_core::volume::{build, Features, Recipe};
-use dv_core::{filter, regress, twohot, Grid, Map, NoiseSource, Pcg32, Schedule};
+use dv_core::{filter, regress, twohot, Grid, Head, Map, NoiseSource, Pcg32, Schedule};
 use half::f16;
 use std::hint::black_box;
 
@@ -47,6 +47,17 @@ fn kernels(c: &mut Criterion) {
     let (mut d, mut u) = (vec![0.0; pixels], vec![0.0; pixels]);
     g.bench_function("regress", |b| {
         b.iter(|| regress::regress::<L>(black_box(&cost), grid, &mut d, &mut u).unwrap())
+    });
+
+    // The reference aggregator's head: 8 channels, 3×3×3, one output channel.
+    let (features, weights) = (rand(8 * L * cells), rand(8 * 27));
+    let head = Head::new(&weights, 0.1).unwrap();
+    let mut head_out = vec![0.0; L * cells];
+    g.bench_function("head_c8", |b| {
+        b.iter(|| {
+            head.run(black_box(&features), (L, grid.h(), grid.w()), 0..L, &mut head_out)
+                .unwrap()
+        })
     });
 
     let x = rand(L * cells);

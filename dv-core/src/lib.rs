@@ -45,7 +45,7 @@
 //! ```
 //!
 //! Modules follow the paper's concepts: [`schedule`], [`twohot`], [`filter`], [`ddim`],
-//! [`renewal`], [`integrate`], [`regress`], [`volume`], [`noise`], [`metrics`], and the loop
+//! [`renewal`], [`integrate`], [`regress`], [`head`], [`volume`], [`noise`], [`metrics`], and the loop
 //! in [`sampler`], configured by [`config`].
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
 
@@ -54,6 +54,7 @@ pub mod ddim;
 pub mod error;
 pub mod filter;
 pub mod grid;
+pub mod head;
 pub mod integrate;
 pub mod metrics;
 pub mod noise;
@@ -69,6 +70,7 @@ pub use config::{Config, EpsFrom, Preset, Start};
 pub use error::{Error, SampleError};
 pub use filter::TimeBias;
 pub use grid::{Grid, Map, Pixels, DOWNSAMPLE};
+pub use head::Head;
 pub use metrics::Metrics;
 pub use noise::{NoiseSource, Pcg32, Replay};
 pub use renewal::Renewal;

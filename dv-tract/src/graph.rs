@@ -81,6 +81,74 @@ pub fn sized_file(file: &str, w: usize, h: usize) -> String {
 /// A runnable plan.
 pub(crate) type Plan = Arc<TypedRunnableModel>;
 
+/// A graph's trailing one-output-channel 3×3×3 convolution (stride 1, zero padding 1), taken
+/// out of the plan to run in `dv_core::head`: tract's matrix kernels compute 16 output channels
+/// at a time, so this layer ran at 1/16 of their speed (115 of 522 ms of the reference
+/// aggregator's pass at 640×480, 24 ms in `dv_core::head`).
+#[derive(Debug, Clone)]
+pub(crate) struct PeeledHead {
+    /// `[C][3][3][3]`.
+    pub(crate) weights: Vec<f32>,
+    /// The output channel's bias.
+    pub(crate) bias: f32,
+}
+
+impl PeeledHead {
+    /// The `dv-core` view of it.
+    pub(crate) fn head(&self) -> std::result::Result<dv_core::Head<'_>, dv_core::Error> {
+        dv_core::Head::new(&self.weights, self.bias)
+    }
+
+    /// Makes the input of `model`'s only output a trailing convolution `dv_core::head` computes
+    /// (f32, one output channel, 3×3×3, stride and dilation 1, padding 1, one group, constant
+    /// weights and bias, batch 1) the model's output instead, and returns that convolution's
+    /// weights. Any other graph is left as it is (`None`).
+    fn peel(model: &mut TypedModel) -> Option<PeeledHead> {
+        use tract_nnef::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec};
+        use tract_nnef::tract_core::ops::nn::DataFormat;
+        let [out] = model.outputs[..] else { return None };
+        let node = model.node(out.node);
+        let conv = node.op_as::<Conv>()?;
+        let spec = &conv.pool_spec;
+        let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
+        let padded_by_one = matches!(&spec.padding, PaddingSpec::Explicit(a, b)
+            if a.iter().chain(b.iter()).all(|&p| p == 1));
+        let is_head = spec.data_format == DataFormat::NCHW
+            && spec.kernel_shape[..] == [3, 3, 3]
+            && padded_by_one
+            && ones(&spec.strides)
+            && ones(&spec.dilations)
+            && spec.output_channels == 1
+            && conv.group == 1
+            && conv.q_params.is_none()
+            && conv.kernel_fmt == KernelFormat::OIHW
+            && node.inputs.len() == 3;
+        if !is_head {
+            return None;
+        }
+        let data = model.outlet_fact(node.inputs[0]).ok()?;
+        let dims = data.shape.as_concrete()?;
+        let konst = |i: usize| {
+            let k = model.outlet_fact(node.inputs[i]).ok()?.konst.clone()?;
+            let k = k.cast_to::<f32>().ok()?;
+            Some(k.try_as_plain_ram().ok()?.as_slice::<f32>().ok()?.to_vec())
+        };
+        let (weights, bias) = (konst(1)?, konst(2)?);
+        let channels = spec.input_channels;
+        if data.datum_type != f32::datum_type()
+            || dims.len() != 5
+            || dims[0] != 1
+            || dims[1] != channels
+            || weights.len() != channels * dv_core::head::TAPS
+            || bias.len() != 1
+        {
+            return None;
+        }
+        model.outputs = vec![node.inputs[0]];
+        Some(PeeledHead { weights, bias: bias[0] })
+    }
+}
+
 enum Source {
     #[cfg(feature = "onnx")]
     Onnx(tract_onnx::prelude::InferenceModel),
@@ -215,14 +283,16 @@ impl Graph {
         })
     }
 
-    /// Plans the graph for a padded `rows × cols` frame.
+    /// Plans the graph for a padded `rows × cols` frame; with `peel_head`, a trailing
+    /// convolution [`PeeledHead::peel`] recognises is returned for `dv-core` to run instead.
     pub(crate) fn plan(
         &self,
         shapes: &InputShapes,
         (rows, cols): (usize, usize),
         multiple: usize,
         precision: Precision,
-    ) -> Result<Plan> {
+        peel_head: bool,
+    ) -> Result<(Plan, Option<PeeledHead>)> {
         let err = |e| graph_err(&self.file, e);
         #[cfg(not(feature = "onnx"))]
         let _ = (shapes, multiple); // only ONNX graphs are typed per size here
@@ -242,7 +312,7 @@ impl Graph {
                 }
             },
         };
-        let typed = if precision == Precision::F16 {
+        let mut typed = if precision == Precision::F16 {
             let filter = tract_nnef::tract_core::transform::NodeFilter {
                 include: None,
                 exclude: Some(vec!["/head".into()]),
@@ -253,7 +323,13 @@ impl Graph {
         } else {
             typed
         };
-        typed.into_optimized().and_then(|m| m.into_runnable()).map_err(err)
+        let head = if peel_head { PeeledHead::peel(&mut typed) } else { None };
+        if let Some(h) = &head {
+            h.head()
+                .map_err(|e| graph_err(&self.file, format!("its last convolution: {e}")))?;
+        }
+        let plan = typed.into_optimized().and_then(|m| m.into_runnable()).map_err(err)?;
+        Ok((plan, head))
     }
 
     /// The ONNX graph typed for a padded `rows × cols` frame.
@@ -336,6 +412,19 @@ pub(crate) fn output_into(file: &str, v: &TValue, want: &[usize], out: &mut Vec<
     out.clear();
     out.extend(view.iter().copied());
     Ok(())
+}
+
+/// A graph output as an f32 slice, checking its type and shape.
+pub(crate) fn output_f32<'v>(file: &str, v: &'v TValue, want: &[usize]) -> Result<&'v [f32]> {
+    if v.shape() != want || v.datum_type() != f32::datum_type() {
+        return Err(Error::Interface {
+            file: file.into(),
+            message: format!("output {:?} {:?}, expected f32 {want:?}", v.datum_type(), v.shape()),
+        });
+    }
+    v.try_as_plain_ram()
+        .and_then(|p| p.as_slice::<f32>())
+        .map_err(|e| graph_err(file, e))
 }
 
 /// A tensor of `shape` from `data`, cast to the datum type the plan's input `i` expects (f32 or

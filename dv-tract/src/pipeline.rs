@@ -4,7 +4,7 @@
 
 use crate::bundle::{Bundle, LEVELS};
 use crate::error::{Error, Result};
-use crate::graph::{self, int8_file, Graph, Plan, Precision};
+use crate::graph::{self, int8_file, Graph, PeeledHead, Plan, Precision};
 use dv_core::config::Config;
 use dv_core::volume::{build, Features, VolumeData, VolumeView};
 use dv_core::{Aggregator, Grid, NoiseSource, Pcg32, Pixels, Sampler, TimeBias, Workspace};
@@ -43,6 +43,9 @@ pub struct Options {
     pub precision: Precision,
     /// Threads for tract's matrix products (1: the calling thread only).
     pub threads: usize,
+    /// Leave an aggregator graph's trailing one-channel 3×3×3 convolution in tract instead of
+    /// running it in `dv_core::head` (same result within f32 rounding; for comparisons).
+    pub head_in_graph: bool,
 }
 
 /// Most threads accepted by [`Options::threads`].
@@ -55,6 +58,7 @@ impl Default for Options {
             keep_steps: false,
             precision: Precision::F32,
             threads: 1,
+            head_in_graph: false,
         }
     }
 }
@@ -76,6 +80,8 @@ pub struct Timings {
     pub passes: Vec<Duration>,
     /// All fused regressions of the frame (dv-core, on `threads` threads).
     pub regress: Duration,
+    /// All aggregator heads run in `dv_core::head` (part of `base` and `passes`).
+    pub head: Duration,
     /// The whole sampler (graph runs included).
     pub sampler: Duration,
     /// The whole frame.
@@ -117,8 +123,8 @@ pub struct Output {
 
 struct Plans {
     encoder: Plan,
-    base: Plan,
-    aggregator: Plan,
+    base: (Plan, Option<PeeledHead>),
+    aggregator: (Plan, Option<PeeledHead>),
 }
 
 /// A loaded bundle ready to run frames.
@@ -143,6 +149,7 @@ struct Graphs<'p> {
     base_time: Duration,
     passes: Vec<Duration>,
     regress_time: Duration,
+    head_time: Duration,
 }
 
 impl Graphs<'_> {
@@ -154,12 +161,43 @@ impl Graphs<'_> {
         .into())
     }
 
-    fn cost(&self, file: &str, out: TVec<TValue>, cost: &mut [f32]) -> Result<()> {
-        let want = [1, 1, LEVELS, self.shape[3], self.shape[4]];
-        let mut v = Vec::with_capacity(cost.len());
-        graph::output_into(file, &out[0], &want, &mut v)?;
-        cost.copy_from_slice(&v);
-        Ok(())
+    /// The cost from a graph's output: the output itself, or the features its peeled head
+    /// turns into the cost (in bands of levels, one per thread; bit-identical to one band).
+    fn cost(&mut self, file: &str, head: Option<&PeeledHead>, out: TVec<TValue>, cost: &mut [f32]) -> Result<()> {
+        let [.., rows, cols] = self.shape;
+        let Some(head) = head else {
+            let mut v = Vec::with_capacity(cost.len());
+            graph::output_into(file, &out[0], &[1, 1, LEVELS, rows, cols], &mut v)?;
+            cost.copy_from_slice(&v);
+            return Ok(());
+        };
+        let t0 = Instant::now();
+        let head = head.head()?;
+        let want = [1, head.channels(), LEVELS, rows, cols];
+        let x = graph::output_f32(file, &out[0], &want)?;
+        let plane = rows * cols;
+        let bands = self.threads.clamp(1, LEVELS);
+        let per = LEVELS.div_ceil(bands);
+        let dims = (LEVELS, rows, cols);
+        let r = if bands == 1 || cost.len() != LEVELS * plane {
+            head.run(x, dims, 0..LEVELS, cost)
+        } else {
+            std::thread::scope(|s| {
+                let jobs: Vec<_> = cost
+                    .chunks_mut(per * plane)
+                    .enumerate()
+                    .map(|(i, c)| {
+                        let planes = i * per..i * per + c.len() / plane;
+                        s.spawn(move || head.run(x, dims, planes, c))
+                    })
+                    .collect();
+                // A panic in a band is a bug in dv-core: pass it on rather than hide it.
+                jobs.into_iter()
+                    .try_for_each(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+            })
+        };
+        self.head_time += t0.elapsed();
+        Ok(r?)
     }
 }
 
@@ -168,16 +206,18 @@ impl Aggregator for Graphs<'_> {
 
     fn base(&mut self, v: &VolumeView<'_>, cost: &mut [f32]) -> Result<()> {
         let t0 = Instant::now();
-        let plan = &self.plans.base;
+        let plans = self.plans;
+        let (plan, head) = &plans.base;
         let out = graph::run(plan, self.base_file, self.executor, tvec![self.volume(plan, v)?])?;
-        self.cost(self.base_file, out, cost)?;
+        self.cost(self.base_file, head.as_ref(), out, cost)?;
         self.base_time = t0.elapsed();
         Ok(())
     }
 
     fn filtered(&mut self, v: &VolumeView<'_>, w: &[f32], cost: &mut [f32]) -> Result<()> {
         let t0 = Instant::now();
-        let plan = &self.plans.aggregator;
+        let plans = self.plans;
+        let (plan, head) = &plans.aggregator;
         let filt = graph::input(plan, 1, &[1, 1, LEVELS, self.shape[3], self.shape[4]], w)?;
         let out = graph::run(
             plan,
@@ -185,7 +225,7 @@ impl Aggregator for Graphs<'_> {
             self.executor,
             tvec![self.volume(plan, v)?, filt.into()],
         )?;
-        self.cost(self.agg_file, out, cost)?;
+        self.cost(self.agg_file, head.as_ref(), out, cost)?;
         self.passes.push(t0.elapsed());
         Ok(())
     }
@@ -361,10 +401,11 @@ impl Pipeline {
         let enc = if p == Precision::F16 { Precision::F32 } else { p };
         let [img, vol, filt] = input_shapes(m.channels);
         let size = (ph, pw);
+        let peel = !self.options.head_in_graph;
         let plans = Plans {
-            encoder: self.encoder.plan(&[img, img], size, multiple, enc)?,
-            base: self.base.plan(&[vol], size, multiple, p)?,
-            aggregator: self.aggregator.plan(&[vol, filt], size, multiple, p)?,
+            encoder: self.encoder.plan(&[img, img], size, multiple, enc, false)?.0,
+            base: self.base.plan(&[vol], size, multiple, p, peel)?,
+            aggregator: self.aggregator.plan(&[vol, filt], size, multiple, p, peel)?,
         };
         self.plans.insert((pw, ph), plans);
         Ok(t0.elapsed())
@@ -430,6 +471,7 @@ impl Pipeline {
             base_time: Duration::ZERO,
             passes: Vec::new(),
             regress_time: Duration::ZERO,
+            head_time: Duration::ZERO,
         }
     }
 
@@ -488,6 +530,7 @@ impl Pipeline {
         let (mut d, mut u) = (vec![0.0f32; f.pw * f.ph], vec![0.0f32; f.pw * f.ph]);
         graphs.regress::<LEVELS>(&cost, f.grid, Pixels::All, &mut d, Some(&mut u))?;
         timings.regress = graphs.regress_time;
+        timings.head = graphs.head_time;
         timings.sampler = t0.elapsed();
         let disparity = f.crop(&d);
         Ok(Output {
@@ -556,6 +599,7 @@ impl Pipeline {
         timings.base = graphs.base_time;
         timings.passes = graphs.passes;
         timings.regress = graphs.regress_time;
+        timings.head = graphs.head_time;
         Ok(Output {
             width: f.crop.0,
             height: f.crop.1,

@@ -16,9 +16,20 @@ fn pair() -> (usize, usize, Vec<u8>, Vec<u8>) {
 
 #[test]
 fn graphs_match_pytorch() {
+    // The aggregators' last convolution in dv-core (the default), and left in tract.
+    for head_in_graph in [false, true] {
+        println!("head in graph: {head_in_graph}");
+        graphs_match_pytorch_with(Options {
+            head_in_graph,
+            ..Options::default()
+        });
+    }
+}
+
+fn graphs_match_pytorch_with(options: Options) {
     let bundle = Bundle::load(bundle_dir()).expect("bundle");
     let recipe = bundle.recipe();
-    let mut p = Pipeline::new(bundle, Options::default()).expect("pipeline");
+    let mut p = Pipeline::new(bundle, options).expect("pipeline");
     let (w, h, _, _) = pair();
     // The encoder on PyTorch's own normalised inputs (isolates the graph from normalisation).
     let (_, left) = read_npy("left_normalised");

@@ -1,0 +1,307 @@
+//! The aggregator's head: a 3×3×3 convolution (stride 1, zero padding 1) from `C` feature
+//! channels to the one-channel logit cost.
+//!
+//! Why it lives here rather than in the graph: a convolution with one output channel is a
+//! matrix product with one row, and tract's matrix kernels compute 16 rows at a time, so the
+//! head of the reference aggregator took 115 of its 522 ms a pass at 640×480 (`/head` conv
+//! plus its padding) for 0.2 GMAC. Written as row `axpy`s over the image width it
+//! vectorises on any SIMD width. `dv-tract` peels such a trailing convolution off a graph at
+//! plan time (when it finds one) and runs it here.
+//!
+//! ```
+//! use dv_core::head::Head;
+//! // Two channels; the centre tap of channel 1 copies it, bias 0.5.
+//! let mut weights = [0.0f32; 2 * 27];
+//! weights[27 + 13] = 1.0;
+//! let head = Head::new(&weights, 0.5)?;
+//! let (levels, rows, cols) = (2, 3, 4);
+//! let x: Vec<f32> = (0..2 * levels * rows * cols).map(|i| i as f32).collect();
+//! let mut cost = vec![0.0f32; levels * rows * cols];
+//! head.run(&x, (levels, rows, cols), 0..levels, &mut cost)?;
+//! assert_eq!(cost[5], x[levels * rows * cols + 5] + 0.5);
+//! # Ok::<(), dv_core::Error>(())
+//! ```
+
+use crate::error::{check_len, Error};
+use core::ops::Range;
+
+/// Taps of one channel's 3×3×3 kernel.
+pub const TAPS: usize = 27;
+
+/// The head's weights (`[C][3][3][3]`, depth then rows then columns) and bias.
+#[derive(Debug, Clone, Copy)]
+pub struct Head<'a> {
+    weights: &'a [f32],
+    bias: f32,
+}
+
+impl<'a> Head<'a> {
+    /// A head over `weights.len() / 27` channels; the weights and bias must be finite.
+    pub fn new(weights: &'a [f32], bias: f32) -> Result<Self, Error> {
+        if weights.is_empty() || !weights.len().is_multiple_of(TAPS) {
+            return Err(Error::Dimensions("head weights must be C·27 values, C ≥ 1"));
+        }
+        if !bias.is_finite() || !weights.iter().all(|w| w.is_finite()) {
+            return Err(Error::NonFinite("head weights"));
+        }
+        Ok(Head { weights, bias })
+    }
+
+    /// Input channels `C`.
+    pub fn channels(&self) -> usize {
+        self.weights.len() / TAPS
+    }
+
+    /// Output levels `planes` of the cost for `x` (`[C][levels][rows][cols]`): `out` holds
+    /// exactly those planes (`planes.len()·rows·cols`). Each output value is summed in the
+    /// same order whatever the split into plane bands (one per thread) or the instruction set,
+    /// so every split gives bit-identical values.
+    pub fn run(
+        &self,
+        x: &[f32],
+        (levels, rows, cols): (usize, usize, usize),
+        planes: Range<usize>,
+        out: &mut [f32],
+    ) -> Result<(), Error> {
+        if levels == 0 || rows == 0 || cols == 0 {
+            return Err(Error::Dimensions("head input has an empty axis"));
+        }
+        if planes.start > planes.end || planes.end > levels {
+            return Err(Error::Dimensions("head planes outside the volume"));
+        }
+        let plane = rows
+            .checked_mul(cols)
+            .ok_or(Error::Dimensions("head plane too large"))?;
+        let len = self
+            .channels()
+            .checked_mul(levels)
+            .and_then(|n| n.checked_mul(plane))
+            .ok_or(Error::Dimensions("head input too large"))?;
+        check_len("head input", x.len(), len)?;
+        check_len("head output", out.len(), planes.len() * plane)?;
+        let job = Job {
+            head: *self,
+            x,
+            dims: (levels, rows, cols),
+            planes,
+            out,
+        };
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, the only feature `planes_avx2` enables.
+            #[allow(unsafe_code)]
+            unsafe {
+                planes_avx2(job)
+            };
+            return Ok(());
+        }
+        planes_loop(job);
+        Ok(())
+    }
+}
+
+/// A head convolution with its lengths checked.
+struct Job<'a> {
+    head: Head<'a>,
+    x: &'a [f32],
+    dims: (usize, usize, usize),
+    planes: Range<usize>,
+    out: &'a mut [f32],
+}
+
+/// [`planes_loop`] compiled for AVX2: wider vectors, no FMA (it would change the rounding), so
+/// the same bits as the baseline's.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+fn planes_avx2(job: Job<'_>) {
+    planes_loop(job)
+}
+
+/// Columns computed together, their sums kept in registers across all `27·C` taps.
+const CHUNK: usize = 32;
+
+/// One output row at a time. Every value is the bias plus, in order of channel, depth tap,
+/// row tap and column tap, the products whose input lies inside the volume (zero padding:
+/// skipping a tap adds exactly the zero a padded input would). Interior columns go
+/// [`CHUNK`] at a time (the last chunk overlaps the one before rather than leaving a
+/// remainder: recomputing a value gives the same bits); the two edge columns, and rows too
+/// narrow for a chunk, go one value at a time.
+#[inline(always)]
+fn planes_loop(job: Job<'_>) {
+    let Job {
+        head,
+        x,
+        dims: (levels, rows, cols),
+        planes,
+        out,
+    } = job;
+    let plane = rows * cols;
+    // Start of input row (c, z, r) for the taps of output row (l, y), or None off the volume.
+    let row_start = |c: usize, l: usize, y: usize, dz: usize, dy: usize| {
+        let z = (l + dz).checked_sub(1).filter(|&z| z < levels)?;
+        let r = (y + dy).checked_sub(1).filter(|&r| r < rows)?;
+        Some((c * levels + z) * plane + r * cols)
+    };
+    for (l, out_plane) in planes.zip(out.chunks_exact_mut(plane)) {
+        for (y, out_row) in out_plane.chunks_exact_mut(cols).enumerate() {
+            let chunked = cols >= CHUNK + 2;
+            if chunked {
+                let last = cols - 1 - CHUNK;
+                let mut i = 1;
+                loop {
+                    let mut acc = [head.bias; CHUNK];
+                    for (c, kernel) in head.weights.chunks_exact(TAPS).enumerate() {
+                        for (t, k) in kernel.chunks_exact(3).enumerate() {
+                            let Some(start) = row_start(c, l, y, t / 3, t % 3) else {
+                                continue;
+                            };
+                            let src = &x[start + i - 1..start + i + CHUNK + 1];
+                            let (k0, k1, k2) = (k[0], k[1], k[2]);
+                            for (j, a) in acc.iter_mut().enumerate() {
+                                *a = *a + k0 * src[j] + k1 * src[j + 1] + k2 * src[j + 2];
+                            }
+                        }
+                    }
+                    out_row[i..i + CHUNK].copy_from_slice(&acc);
+                    if i == last {
+                        break;
+                    }
+                    i = (i + CHUNK).min(last);
+                }
+            }
+            let point = |i: usize| {
+                let mut a = head.bias;
+                for (c, kernel) in head.weights.chunks_exact(TAPS).enumerate() {
+                    for (t, k) in kernel.chunks_exact(3).enumerate() {
+                        let Some(start) = row_start(c, l, y, t / 3, t % 3) else {
+                            continue;
+                        };
+                        for (dx, k) in k.iter().enumerate() {
+                            if let Some(q) = (i + dx).checked_sub(1).filter(|&q| q < cols) {
+                                a += k * x[start + q];
+                            }
+                        }
+                    }
+                }
+                a
+            };
+            if chunked {
+                out_row[0] = point(0);
+                out_row[cols - 1] = point(cols - 1);
+            } else {
+                for (i, o) in out_row.iter_mut().enumerate() {
+                    *o = point(i);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The convolution written out term by term from its definition, in f64.
+    fn naive(x: &[f32], w: &[f32], bias: f32, (levels, rows, cols): (usize, usize, usize)) -> Vec<f64> {
+        let channels = w.len() / TAPS;
+        let mut out = vec![bias as f64; levels * rows * cols];
+        for l in 0..levels {
+            for y in 0..rows {
+                for xx in 0..cols {
+                    let mut s = 0.0;
+                    for c in 0..channels {
+                        for (dz, dy, dx) in (0..27).map(|t| (t / 9, t / 3 % 3, t % 3)) {
+                            let (z, r, q) = (l + dz, y + dy, xx + dx);
+                            if z < 1 || r < 1 || q < 1 || z > levels || r > rows || q > cols {
+                                continue;
+                            }
+                            let v = x[((c * levels + z - 1) * rows + r - 1) * cols + q - 1];
+                            s += f64::from(w[c * 27 + dz * 9 + dy * 3 + dx]) * f64::from(v);
+                        }
+                    }
+                    out[(l * rows + y) * cols + xx] += s;
+                }
+            }
+        }
+        out
+    }
+
+    fn lcg(seed: u32, n: usize) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_the_definition_on_odd_sizes() {
+        // Includes one-column and one-row volumes (both edge paths at once).
+        for &(c, dims) in &[
+            (3, (5, 4, 7)),
+            (2, (1, 1, 1)),
+            (1, (3, 1, 5)),
+            (4, (2, 6, 1)),
+            (8, (6, 5, 33)),
+        ] {
+            let (l, r, q) = dims;
+            let x = lcg(1, c * l * r * q);
+            let w = lcg(2, c * 27);
+            let head = Head::new(&w, 0.25).unwrap();
+            let mut out = vec![0.0f32; l * r * q];
+            head.run(&x, dims, 0..l, &mut out).unwrap();
+            for (i, (a, b)) in out.iter().zip(naive(&x, &w, 0.25, dims)).enumerate() {
+                // 27·C products of |·| ≤ 0.25: f32 summation error well under 1e-5.
+                assert!((f64::from(*a) - b).abs() < 1e-5, "{c} {dims:?} [{i}] {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn plane_bands_are_bit_identical() {
+        let dims = (7, 5, 19);
+        let x = lcg(3, 4 * 7 * 5 * 19);
+        let w = lcg(4, 4 * 27);
+        let head = Head::new(&w, -0.1).unwrap();
+        let mut whole = vec![0.0f32; 7 * 95];
+        head.run(&x, dims, 0..7, &mut whole).unwrap();
+        let mut banded = vec![0.0f32; 7 * 95];
+        let (a, b) = banded.split_at_mut(3 * 95);
+        head.run(&x, dims, 0..3, a).unwrap();
+        head.run(&x, dims, 3..7, b).unwrap();
+        assert_eq!(whole, banded);
+    }
+
+    #[test]
+    fn refuses_bad_shapes_and_values() {
+        let w = [0.0f32; 27];
+        assert!(matches!(Head::new(&w[..26], 0.0), Err(Error::Dimensions(_))));
+        assert!(matches!(Head::new(&[], 0.0), Err(Error::Dimensions(_))));
+        assert!(matches!(Head::new(&w, f32::NAN), Err(Error::NonFinite(_))));
+        let head = Head::new(&w, 0.0).unwrap();
+        let x = [0.0f32; 24];
+        let mut out = [0.0f32; 24];
+        assert!(matches!(
+            head.run(&x, (2, 3, 4), 0..2, &mut out[..23]),
+            Err(Error::BufferSize { .. })
+        ));
+        assert!(matches!(
+            head.run(&x[..23], (2, 3, 4), 0..2, &mut out),
+            Err(Error::BufferSize { .. })
+        ));
+        assert!(matches!(
+            head.run(&x, (2, 3, 4), 1..3, &mut out[..12]),
+            Err(Error::Dimensions(_))
+        ));
+        assert!(matches!(
+            head.run(&x, (0, 3, 4), 0..0, &mut out[..0]),
+            Err(Error::Dimensions(_))
+        ));
+        assert!(matches!(
+            head.run(&x, (usize::MAX, 3, 4), 0..1, &mut out[..12]),
+            Err(Error::Dimensions(_))
+        ));
+    }
+}
