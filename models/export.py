@@ -38,14 +38,21 @@ class EncoderGraph(nn.Module):
 
 
 class PhaseDeconv3d(nn.Module):
-    """``ConvTranspose3d(k=3, s=2, p=1, output_padding=1)`` + eval BatchNorm, as 8 small convs.
+    """``ConvTranspose3d(k=3, s=2, p=1, output_padding=1)`` + eval BatchNorm, as one 2×2×2 conv.
 
     The same function, written so tract never builds the transposed conv's column buffer
     (27·C_out rows per input voxel) or its bias broadcast to the output shape — together
     ~190 MB at 640x480. Output voxel o = 2i + k − 1 on each axis, so even outputs take tap
-    k=1 at i=o/2 and odd outputs taps k=2 at i and k=0 at i+1: each of the 8 parity phases
-    is a plain conv with a 1- or 2-wide kernel (the exact 27 taps, no zero taps), and the
-    phases are interleaved by a reshape/transpose. BatchNorm is folded into the phase convs."""
+    k=1 at i=o/2 and odd outputs taps k=2 at i and k=0 at i+1: each of the 8 parity phases is
+    a conv with a 1- or 2-wide kernel over offsets {0, 1}. All 8 are one conv with a 2×2×2
+    kernel (the taps a phase does not use are zero) on the input padded once at the far end,
+    with 8·C_out output channels ordered (c_out, pd, ph, pw); three one-axis transposes,
+    coarsest first, interleave the phases. BatchNorm is folded into the conv.
+
+    Why one conv rather than 8 (measured on up1 at 640x480, 16→8 channels on 24×60×80, tract
+    1 thread): one padding instead of eight, and 64 output rows that fill tract's 16-row
+    matrix kernel instead of eight products of 8 rows that half-fill it: 149 → 85 ms, in
+    onnxruntime 67 → 66–74 ms (noise); 2.4× the multiply-adds, all of them in one product."""
 
     def __init__(self, up: nn.Sequential):
         super().__init__()
@@ -55,26 +62,28 @@ class PhaseDeconv3d(nn.Module):
         scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
         shift = bn.bias - bn.running_mean * scale
         w = deconv.weight.detach() * scale.detach()[None, :, None, None, None]  # [cin, cout, 3,3,3]
-        taps = ([1], [2, 0])  # kernel index per conv offset, even then odd phase
-        self.phases = nn.ModuleList()
-        self.pads = []
+        cin, cout = w.shape[0], w.shape[1]
+        taps = ([1], [2, 0])  # kernel index per input offset (0, 1), even then odd phase
+        k = torch.zeros(cout, 2, 2, 2, cin, 2, 2, 2)  # [c_out, pd, ph, pw, c_in, kd, kh, kw]
         for pd in (0, 1):
             for ph in (0, 1):
                 for pw in (0, 1):
-                    k = w[:, :, taps[pd]][:, :, :, taps[ph]][:, :, :, :, taps[pw]]
-                    conv = nn.Conv3d(w.shape[0], w.shape[1], tuple(k.shape[2:]), bias=True)
-                    conv.weight.data = k.transpose(0, 1).contiguous()
-                    conv.bias.data = shift.detach().clone()
-                    self.phases.append(conv)
-                    self.pads.append((0, pw, 0, ph, 0, pd))  # odd phases read one voxel past the end
+                    sub = w[:, :, taps[pd]][:, :, :, taps[ph]][:, :, :, :, taps[pw]]  # [cin, cout, ...]
+                    kd, kh, kw = sub.shape[2:]
+                    k[:, pd, ph, pw, :, :kd, :kh, :kw] = sub.transpose(0, 1)
+        self.cout = cout
+        self.conv = nn.Conv3d(cin, 8 * cout, 2, bias=True)
+        self.conv.weight.data = k.reshape(8 * cout, cin, 2, 2, 2).contiguous()
+        self.conv.bias.data = shift.detach().repeat_interleave(8).contiguous()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, _, d, h, w = x.shape
-        outs = [conv(F.pad(x, pad)) for conv, pad in zip(self.phases, self.pads)]
-        y = torch.stack(outs, -1)  # [B, C, D, H, W, 8], phase index = 4·pd + 2·ph + pw
-        c = y.shape[1]
-        y = y.reshape(b, c, d, h, w, 2, 2, 2).permute(0, 1, 2, 5, 3, 6, 4, 7)
-        return y.reshape(b, c, 2 * d, 2 * h, 2 * w)
+        y = self.conv(F.pad(x, (0, 1, 0, 1, 0, 1)))  # odd phases read one voxel past the end
+        y = y.reshape(b, self.cout, 2, 2, 2, d, h, w)
+        y = y.permute(0, 1, 5, 2, 3, 4, 6, 7)  # [b, c, d, pd, ph, pw, h, w]
+        y = y.permute(0, 1, 2, 3, 6, 4, 5, 7)  # [b, c, d, pd, h, ph, pw, w]
+        y = y.permute(0, 1, 2, 3, 4, 5, 7, 6)  # [b, c, d, pd, h, ph, w, pw]
+        return y.reshape(b, self.cout, 2 * d, 2 * h, 2 * w)
 
 
 def lower_for_tract(agg: net.Aggregator) -> net.Aggregator:

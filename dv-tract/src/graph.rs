@@ -328,7 +328,7 @@ impl Graph {
             h.head()
                 .map_err(|e| graph_err(&self.file, format!("its last convolution: {e}")))?;
         }
-        let plan = typed.into_optimized().and_then(|m| m.into_runnable()).map_err(err)?;
+        let plan = typed.into_optimized().and_then(runnable).map_err(err)?;
         Ok((plan, head))
     }
 
@@ -362,6 +362,98 @@ impl Graph {
             .map_err(err)?;
         gz.finish().map_err(|e| graph_err(&self.file, e))
     }
+}
+
+/// The plan of an optimised model in whichever of tract's two evaluation orders keeps fewer
+/// tensor bytes alive at once. tract's default order minimises the number of live tensors, not
+/// their bytes: on the reference aggregator at 640×480 it packs the 59 MB input of the 1×1
+/// skip conv while the 63 MB padded copy for the strided conv is alive, and keeps the packed
+/// copy until the graph's end; the plain topological order peaks 32 MB lower (`memprofile`).
+fn runnable(model: TypedModel) -> TractResult<Plan> {
+    use tract_nnef::tract_core::{plan::SimplePlan, runtime::RunOptions};
+    let model = Arc::new(model);
+    let tensors = SimplePlan::new_with_options(model.clone(), &RunOptions::default())?;
+    let plain = RunOptions {
+        skip_order_opt_ram: true,
+        ..RunOptions::default()
+    };
+    let topological = SimplePlan::new_with_options(model, &plain)?;
+    Ok(if live_bytes_peak(&topological) < live_bytes_peak(&tensors) {
+        topological
+    } else {
+        tensors
+    })
+}
+
+/// The most bytes of node outputs alive at once when `plan` runs, in the order it runs them:
+/// an output lives from its node's step to its last consumer's (the graph's outputs to the
+/// end). Packed matrix operands count their packed size. Views allocate nothing and keep their
+/// input alive as long as themselves: a lazy im2col (its fact reports the im2col matrix's
+/// size, which is never built) and a reshape (`IntoShape`) that is its input's last consumer
+/// (it takes the input's buffer over; otherwise it copies). Outputs of unknown size count 0.
+fn live_bytes_peak(plan: &Plan) -> usize {
+    use tract_nnef::tract_core::internal::DimLike as _;
+    use tract_nnef::tract_core::ops::{change_axes::IntoShape, matmul::pack::OptMatMulPack};
+    let model = plan.model();
+    let order = plan.order_without_consts();
+    let mut last = vec![None; model.nodes().len()];
+    for (i, &n) in order.iter().enumerate() {
+        last[n] = Some(i);
+        for input in &model.node(n).inputs {
+            last[input.node] = last[input.node].max(Some(i));
+        }
+    }
+    for o in model.output_outlets().into_iter().flatten() {
+        last[o.node] = Some(order.len());
+    }
+    let mut view_of = vec![None; model.nodes().len()];
+    for (i, &n) in order.iter().enumerate() {
+        let node = model.node(n);
+        if let [input] = node.inputs[..] {
+            let reshape = node.op_is::<IntoShape>() && last[input.node] == Some(i);
+            if reshape || node.op().name() == "LazyIm2col" {
+                view_of[n] = Some(input.node);
+            }
+        }
+    }
+    // A view keeps its input alive: extend lifetimes, latest views first, so chains carry over.
+    for &n in order.iter().rev() {
+        if let Some(input) = view_of[n] {
+            last[input] = last[input].max(last[n]);
+        }
+    }
+    let bytes = |n: usize| -> usize {
+        let node = model.node(n);
+        if view_of[n].is_some() {
+            return 0;
+        }
+        let packed = node.op_is::<OptMatMulPack>();
+        node.outputs
+            .iter()
+            .filter_map(|o| {
+                let f = &o.fact;
+                let size = if packed {
+                    f.mem_size()
+                } else {
+                    f.shape.volume() * f.datum_type.size_of()
+                };
+                size.to_usize().ok()
+            })
+            .sum()
+    };
+    let mut frees = vec![Vec::new(); order.len() + 1];
+    for &n in order {
+        if let Some(l) = last[n] {
+            frees[l].push(n);
+        }
+    }
+    let (mut alive, mut peak) = (0usize, 0usize);
+    for (i, &n) in order.iter().enumerate() {
+        alive += bytes(n);
+        peak = peak.max(alive);
+        alive -= frees[i].iter().map(|&m| bytes(m)).sum::<usize>();
+    }
+    peak
 }
 
 /// Runs a plan on `executor`'s threads (`None`: the calling thread only).
