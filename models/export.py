@@ -49,10 +49,9 @@ class PhaseDeconv3d(nn.Module):
     with 8·C_out output channels ordered (c_out, pd, ph, pw); three one-axis transposes,
     coarsest first, interleave the phases. BatchNorm is folded into the conv.
 
-    Why one conv rather than 8 (measured on up1 at 640x480, 16→8 channels on 24×60×80, tract
-    1 thread): one padding instead of eight, and 64 output rows that fill tract's 16-row
-    matrix kernel instead of eight products of 8 rows that half-fill it: 149 → 85 ms, in
-    onnxruntime 67 → 66–74 ms (noise); 2.4× the multiply-adds, all of them in one product."""
+    Why one conv rather than 8: one padding instead of eight, and 64 output rows that fill
+    tract's 16-row matrix kernel instead of eight products of 8 rows that half-fill it, for
+    2.4× the multiply-adds; up1 at 640x480 136–150 → 104–111 ms in tract (models/README.md)."""
 
     def __init__(self, up: nn.Sequential):
         super().__init__()

@@ -2,7 +2,10 @@
 //! is alive then. A counting allocator tracks live heap bytes; each node's own high-water mark
 //! (its scratch buffers included) is recorded while tract evaluates it.
 //!
-//! `cargo run --profile ci -p dv-tract --example memprofile -- models/bundle/aggregator.onnx 640 480 [TOP]`
+//! `cargo run --profile ci -p dv-tract --example memprofile -- models/bundle/aggregator.onnx 640 480 [TOP] [ORDER]`
+//!
+//! `ORDER`: `tensors` (tract's default, fewest live tensors) or `topological` (tract's plain
+//! order); `dv-tract` plans in whichever of the two its byte estimate finds lower.
 //!
 //! The graph's inputs are bound to the bundle's volume shapes for a `WIDTH × HEIGHT` frame
 //! (`volume` [1,16,48,H/4,W/4], `filter` [1,1,48,H/4,W/4]); values are zeros (memory does not
@@ -50,6 +53,15 @@ fn main() -> TractResult<()> {
     let w: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(640);
     let h: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(480);
     let top: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(12);
+    let topological = match args.get(5).map(String::as_str) {
+        None | Some("tensors") => false,
+        Some("topological") => true,
+        Some(o) => {
+            return Err(TractError::msg(format!(
+                "ORDER is `tensors` or `topological`, not `{o}`"
+            )))
+        }
+    };
     let (ch, levels) = (16, 48);
     let mut m = tract_onnx::onnx().model_for_path(file)?;
     let mut feeds = tvec![];
@@ -63,27 +75,58 @@ fn main() -> TractResult<()> {
         m.set_input_fact(i, f32::fact(shape).into())?;
         feeds.push(Tensor::zero::<f32>(&shape)?.into_tvalue());
     }
-    let plan = m.into_optimized()?.into_runnable()?;
+    let options = tract_onnx::tract_core::runtime::RunOptions {
+        skip_order_opt_ram: topological,
+        ..Default::default()
+    };
+    let plan = m.into_optimized()?.into_runnable_with_options(&options)?;
     let base = LIVE.load(Relaxed);
-    println!("{file} at {w}x{h}: plan + constants {:.1} MB", mb(base));
-    let mut rows: Vec<(usize, usize, String)> = vec![];
+    println!(
+        "{file} at {w}x{h}, {} order: plan + constants {:.1} MiB",
+        if topological { "topological" } else { "tensors" },
+        mb(base)
+    );
     let mut state = plan.spawn()?;
+    // One warm-up run, so the timed run below pays no first-touch page faults.
+    state.run(feeds.clone())?;
+    let mut rows: Vec<(usize, usize, f64, String, String)> = vec![];
     state.run_plan_with_eval(feeds, |ctx, st, node, inputs| {
         PEAK.store(LIVE.load(Relaxed), Relaxed);
+        let t0 = std::time::Instant::now();
         let out = tract_onnx::tract_core::plan::eval(ctx, st, node, inputs);
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
         rows.push((
             PEAK.load(Relaxed),
             LIVE.load(Relaxed),
-            format!("{} ({})", node.name, node.op.name()),
+            ms,
+            node.name.clone(),
+            node.op.name().to_string(),
         ));
         out
     })?;
     let peak = rows.iter().map(|r| r.0).max().unwrap_or(0);
-    println!("peak during the run: {:.1} MB live heap", mb(peak));
-    println!("{:>9} {:>9}  node (op), by peak", "peak MB", "after MB");
+    let total: f64 = rows.iter().map(|r| r.2).sum();
+    println!(
+        "peak during the run: {:.1} MiB live heap; {total:.1} ms node by node",
+        mb(peak)
+    );
+    // Time by layer: the first component of the node names (`/up1/conv/Conv.pad` → `up1`).
+    let mut layers: Vec<(String, f64)> = vec![];
+    for r in &rows {
+        let layer = r.3.trim_start_matches('/').split('/').next().unwrap_or("").to_string();
+        match layers.iter_mut().find(|l| l.0 == layer) {
+            Some(l) => l.1 += r.2,
+            None => layers.push((layer, r.2)),
+        }
+    }
+    println!("{:>9}  layer, in run order", "ms");
+    for (layer, ms) in &layers {
+        println!("{ms:>9.1}  {layer}");
+    }
+    println!("{:>9} {:>9} {:>9}  node (op), by peak", "peak MiB", "after MiB", "ms");
     rows.sort_by_key(|r| std::cmp::Reverse(r.0));
-    for (p, after, name) in rows.iter().take(top) {
-        println!("{:>9.1} {:>9.1}  {name}", mb(*p), mb(*after));
+    for (p, after, ms, name, op) in rows.iter().take(top) {
+        println!("{:>9.1} {:>9.1} {ms:>9.2}  {name} ({op})", mb(*p), mb(*after));
     }
     Ok(())
 }
