@@ -101,12 +101,21 @@ impl PeeledHead {
 
     /// Makes the input of `model`'s only output a trailing convolution `dv_core::head` computes
     /// (f32, one output channel, 3×3×3, stride and dilation 1, padding 1, one group, constant
-    /// weights and bias, batch 1) the model's output instead, and returns that convolution's
-    /// weights. Any other graph is left as it is (`None`).
+    /// weights and bias, batch 1; possibly followed by a cast) the model's output instead, and
+    /// returns that convolution's weights. Any other graph is left as it is (`None`).
     fn peel(model: &mut TypedModel) -> Option<PeeledHead> {
+        use tract_nnef::tract_core::ops::cast::Cast;
         use tract_nnef::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec};
         use tract_nnef::tract_core::ops::nn::DataFormat;
-        let [out] = model.outputs[..] else { return None };
+        let [mut out] = model.outputs[..] else { return None };
+        // An f16 plan keeps the head in f32 and casts its output back to f16: look through that
+        // cast (the head's f32 cost is then used as it is, unrounded).
+        let last = model.node(out.node);
+        if let ([input], true) = (&last.inputs[..], last.op_is::<Cast>()) {
+            if model.outlet_successors(*input).len() == 1 {
+                out = *input;
+            }
+        }
         let node = model.node(out.node);
         let conv = node.op_as::<Conv>()?;
         let spec = &conv.pool_spec;
@@ -128,8 +137,23 @@ impl PeeledHead {
         }
         let data = model.outlet_fact(node.inputs[0]).ok()?;
         let dims = data.shape.as_concrete()?;
+        // A constant, or (in an f16 plan) a constant behind casts (f32 → f16 → f32): the casts
+        // are applied to it in order, so the weights are rounded as tract would round them.
         let konst = |i: usize| {
-            let k = model.outlet_fact(node.inputs[i]).ok()?.konst.clone()?;
+            let mut outlet = node.inputs[i];
+            let mut casts = vec![];
+            let mut k = loop {
+                if let Some(k) = model.outlet_fact(outlet).ok()?.konst.clone() {
+                    break k.into_tensor();
+                }
+                let n = model.node(outlet.node);
+                casts.push(n.op_as::<Cast>()?.to);
+                let [input] = n.inputs[..] else { return None };
+                outlet = input;
+            };
+            for dt in casts.into_iter().rev() {
+                k = k.cast_to_dt(dt).ok()?.into_owned();
+            }
             let k = k.cast_to::<f32>().ok()?;
             Some(k.try_as_plain_ram().ok()?.as_slice::<f32>().ok()?.to_vec())
         };

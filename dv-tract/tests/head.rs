@@ -1,0 +1,55 @@
+//! The aggregators' last convolution runs in `dv_core::head` when a plan ends in one (the
+//! shipped bundle's f32 and f16 plans), in tract otherwise (its int8 graphs end in a
+//! quantised head) or when asked to (`Options::head_in_graph`); both ways give the same
+//! disparity within rounding.
+
+use dv_tract::dv_core::Preset;
+use dv_tract::{Bundle, Image, Options, Output, Pipeline, Precision};
+use std::path::PathBuf;
+use std::time::Duration;
+
+fn frame(precision: Precision, head_in_graph: bool) -> Output {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/bundle");
+    let options = Options {
+        precision,
+        head_in_graph,
+        ..Options::default()
+    };
+    let mut pipe = Pipeline::new(Bundle::load(dir).expect("bundle"), options).expect("pipeline");
+    // A textured pair (small: f16 arithmetic is emulated on x86), the right view shifted 6 px.
+    let (w, h) = (64, 48);
+    let texture = |x: usize, y: usize, c: usize| ((x * 37 + y * 91 + c * 53) ^ (x * y)) as u8;
+    let view = |shift: usize| -> Vec<u8> {
+        (0..w * h * 3)
+            .map(|i| texture((i / 3 % w) + shift, i / 3 / w, i % 3))
+            .collect()
+    };
+    let (l, r) = (view(6), view(0));
+    let config = Preset::PcwnetKitti12.config();
+    pipe.run(&Image::new(w, h, &l), &Image::new(w, h, &r), &config, 7)
+        .expect("frame")
+}
+
+fn mean_abs_diff(a: &[f32], b: &[f32]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| f64::from((x - y).abs())).sum::<f64>() / a.len() as f64
+}
+
+#[test]
+fn f32_and_f16_plans_run_the_head_in_dv_core() {
+    // f32: the same sums in another order; f16: tract also rounds its head's output to f16.
+    for (precision, tolerance) in [(Precision::F32, 1e-3), (Precision::F16, 0.05)] {
+        let peeled = frame(precision, false);
+        let kept = frame(precision, true);
+        assert!(peeled.timings.head > Duration::ZERO, "{precision}: head not peeled");
+        assert_eq!(kept.timings.head, Duration::ZERO, "{precision}: head peeled when kept");
+        let d = mean_abs_diff(&peeled.disparity, &kept.disparity);
+        assert!(d < tolerance, "{precision}: mean |Δ| {d} px");
+        assert!(peeled.disparity.iter().all(|v| v.is_finite()));
+    }
+}
+
+#[test]
+fn int8_plans_keep_their_quantised_head() {
+    assert_eq!(frame(Precision::Int8, false).timings.head, Duration::ZERO);
+}
