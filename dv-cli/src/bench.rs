@@ -114,6 +114,7 @@ fn child(a: &BenchArgs) -> Result<ExitCode> {
         "sampler_outside_ms": stage(&|t| ms(t.sampler_outside())),
         "regress_ms": stage(&|t| ms(t.regress)),
         "head_ms": stage(&|t| ms(t.head)),
+        "pointwise_ms": stage(&|t| ms(t.pointwise)),
         "frame_ms": stage(&|t| ms(t.total)),
         "peak_rss_mb": peak_rss_mb(),
     });
@@ -169,8 +170,8 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
                 "--retain",
                 &a.model.retain.to_string(),
             ]);
-            if a.model.head_in_graph {
-                cmd.arg("--head-in-graph");
+            if a.model.layers_in_graph {
+                cmd.arg("--layers-in-graph");
             }
             if let Some(m) = &a.model.model {
                 cmd.arg("--model").arg(m);

@@ -45,10 +45,10 @@ pub struct ModelArgs {
     /// faster for ~190 MB more RSS); 0 = off
     #[arg(long, default_value_t = 0, value_name = "MB")]
     pub retain: usize,
-    /// Run the aggregators' last (one-channel) convolution in tract rather than in dv-core
-    /// (dv-core is ~4x faster at it; for comparisons)
+    /// Run every aggregator layer in tract: otherwise their last (one-channel) convolution and
+    /// their first 1x1x1 convolution of the volume run in dv-core (faster; for comparisons)
     #[arg(long)]
-    pub head_in_graph: bool,
+    pub layers_in_graph: bool,
     /// Fail unless the model covers disparities up to this many pixels
     #[arg(long, value_name = "PX")]
     pub max_disp: Option<f32>,
@@ -173,7 +173,7 @@ impl ModelArgs {
             keep_steps,
             precision: self.precision,
             threads: self.threads as usize,
-            head_in_graph: self.head_in_graph,
+            layers_in_graph: self.layers_in_graph,
         };
         Pipeline::new(bundle, options).context("cannot prepare the model")
     }

@@ -86,16 +86,7 @@ impl<'a> Head<'a> {
             planes,
             out,
         };
-        #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, the only feature `planes_avx2` enables.
-            #[allow(unsafe_code)]
-            unsafe {
-                planes_avx2(job)
-            };
-            return Ok(());
-        }
-        planes_loop(job);
+        planes_any(job);
         Ok(())
     }
 }
@@ -109,13 +100,10 @@ struct Job<'a> {
     out: &'a mut [f32],
 }
 
-/// [`planes_loop`] compiled for AVX2: wider vectors, no FMA (it would change the rounding), so
-/// the same bits as the baseline's.
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "avx2")]
-fn planes_avx2(job: Job<'_>) {
-    planes_loop(job)
-}
+crate::simd::avx2_dispatch!(
+    /// [`planes_loop`] for the best instruction set the CPU has.
+    fn planes_any(job: Job<'_>) => planes_loop
+);
 
 /// Columns computed together, their sums kept in registers across all `27·C` taps.
 const CHUNK: usize = 32;

@@ -45,7 +45,7 @@
 //! ```
 //!
 //! Modules follow the paper's concepts: [`schedule`], [`twohot`], [`filter`], [`ddim`],
-//! [`renewal`], [`integrate`], [`regress`], [`head`], [`volume`], [`noise`], [`metrics`], and the loop
+//! [`renewal`], [`integrate`], [`regress`], [`head`], [`pointwise`], [`volume`], [`noise`], [`metrics`], and the loop
 //! in [`sampler`], configured by [`config`].
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
 
@@ -58,10 +58,12 @@ pub mod head;
 pub mod integrate;
 pub mod metrics;
 pub mod noise;
+pub mod pointwise;
 pub mod regress;
 pub mod renewal;
 pub mod sampler;
 pub mod schedule;
+mod simd;
 pub mod twohot;
 pub mod volume;
 pub mod workspace;
@@ -73,6 +75,7 @@ pub use grid::{Grid, Map, Pixels, DOWNSAMPLE};
 pub use head::Head;
 pub use metrics::Metrics;
 pub use noise::{NoiseSource, Pcg32, Replay};
+pub use pointwise::Pointwise;
 pub use renewal::Renewal;
 pub use sampler::{Aggregator, Sampler, StepReport};
 pub use schedule::{Schedule, MAX_STEPS, T};

@@ -254,16 +254,7 @@ pub fn regress_rows<const L: usize>(
         disparity,
         uncertainty,
     };
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, the only feature `rows_avx2` enables.
-        #[allow(unsafe_code)]
-        unsafe {
-            rows_avx2::<L>(job)
-        };
-        return Ok(());
-    }
-    rows::<L>(job);
+    rows_any::<L>(job);
     Ok(())
 }
 
@@ -277,14 +268,11 @@ struct Job<'a> {
     uncertainty: Option<&'a mut [f32]>,
 }
 
-/// [`rows`] compiled for AVX2 (chosen at run time with `std` on x86-64): twice the lanes of
-/// the SSE2 baseline. No FMA and no reassociation, so every value is bit-identical to the
-/// baseline's.
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "avx2")]
-fn rows_avx2<const L: usize>(job: Job<'_>) {
-    rows::<L>(job)
-}
+crate::simd::avx2_dispatch!(
+    /// [`rows`] for the best instruction set the CPU has (AVX2 has twice the lanes of the
+    /// SSE2 baseline; every value is bit-identical either way).
+    fn rows_any<const L: usize>(job: Job<'_>) => rows
+);
 
 /// The row loop of [`regress_rows`], for whatever instruction set the caller was compiled for
 /// (inlined into it); writes the uncertainty only when asked for it.

@@ -180,6 +180,118 @@ enum Source {
     Nnef(HashMap<(usize, usize), TypedModel>),
 }
 
+/// A graph's first 1×1×1 convolution of the volume (or of the filtered volume `V ⊙ W`), taken
+/// out of the plan to run in `dv_core::pointwise`: tract packs the whole f32 volume into its
+/// matrix-panel layout for it (59 MB and 55 ms at 640×480 for a 28 ms product, and the graph
+/// run's memory peak). Its output becomes an extra last input of the plan.
+#[derive(Debug, Clone)]
+pub(crate) struct PeeledSkip {
+    /// `[O][C]`.
+    pub(crate) weights: Vec<f32>,
+    /// `[O]`.
+    pub(crate) bias: Vec<f32>,
+    /// Whether it takes `V ⊙ W` (the graph's product of its two inputs) rather than `V`.
+    pub(crate) filtered: bool,
+    /// The new input's shape, `[1, O, L, h, w]`.
+    pub(crate) shape: Vec<usize>,
+}
+
+impl PeeledSkip {
+    /// The `dv-core` view of it.
+    pub(crate) fn pointwise(&self) -> std::result::Result<dv_core::Pointwise<'_>, dv_core::Error> {
+        dv_core::Pointwise::new(&self.weights, &self.bias)
+    }
+
+    /// Finds an f32 1×1×1 convolution (stride, dilation and groups 1, no padding, constant
+    /// weights and bias, batch 1) whose data is the model's first input, or the product of its
+    /// first two inputs (the volume and the filter); replaces its output by a new last model
+    /// input and returns its weights. Any other graph is left as it is (`None`).
+    fn peel(model: &mut TypedModel) -> Option<PeeledSkip> {
+        use tract_nnef::tract_core::ops::binary::TypedBinOp;
+        use tract_nnef::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec};
+        use tract_nnef::tract_core::ops::nn::DataFormat;
+        let volume = *model.inputs.first()?;
+        let filter = model.inputs.get(1).copied();
+        let mut sources = vec![(volume, false)];
+        if let Some(filter) = filter {
+            for inlet in model.outlet_successors(volume) {
+                let n = model.node(inlet.node);
+                let pair = n.inputs[..] == [volume, filter] || n.inputs[..] == [filter, volume];
+                if pair && n.op_as::<TypedBinOp>().is_some_and(|b| b.0.name() == "Mul") {
+                    sources.push((OutletId::new(n.id, 0), true));
+                }
+            }
+        }
+        let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
+        let (conv_node, filtered) = sources.iter().find_map(|&(src, filtered)| {
+            model.outlet_successors(src).iter().find_map(|inlet| {
+                let n = model.node(inlet.node);
+                let conv = n.op_as::<Conv>()?;
+                let spec = &conv.pool_spec;
+                let unpadded = match &spec.padding {
+                    PaddingSpec::Valid => true,
+                    PaddingSpec::Explicit(a, b) => a.iter().chain(b.iter()).all(|&p| p == 0),
+                    _ => false,
+                };
+                let pointwise = spec.data_format == DataFormat::NCHW
+                    && spec.kernel_shape[..] == [1, 1, 1]
+                    && unpadded
+                    && ones(&spec.strides)
+                    && ones(&spec.dilations)
+                    && conv.group == 1
+                    && conv.q_params.is_none()
+                    && conv.kernel_fmt == KernelFormat::OIHW
+                    && n.inputs.len() == 3
+                    && n.inputs[0] == src;
+                pointwise.then_some((n.id, filtered))
+            })
+        })?;
+        let node = model.node(conv_node);
+        let conv = node.op_as::<Conv>()?;
+        let (o, c) = (conv.pool_spec.output_channels, conv.pool_spec.input_channels);
+        let konst = |i: usize| {
+            let k = model.outlet_fact(node.inputs[i]).ok()?.konst.clone()?;
+            let k = k.cast_to::<f32>().ok()?;
+            Some(k.try_as_plain_ram().ok()?.as_slice::<f32>().ok()?.to_vec())
+        };
+        let (weights, bias) = (konst(1)?, konst(2)?);
+        let out = model.outlet_fact(OutletId::new(conv_node, 0)).ok()?;
+        let shape = out.shape.as_concrete()?.to_vec();
+        if out.datum_type != f32::datum_type()
+            || shape.len() != 5
+            || shape[0] != 1
+            || shape[1] != o
+            || weights.len() != o * c
+            || bias.len() != o
+        {
+            return None;
+        }
+        let fact = out.clone();
+        let successors = model.outlet_successors(OutletId::new(conv_node, 0)).to_vec();
+        let name = format!("{}.dv_core_pointwise", node.name);
+        let input = model.add_source(name, fact).ok()?;
+        for inlet in successors {
+            model.add_edge(input, inlet).ok()?;
+        }
+        Some(PeeledSkip {
+            weights,
+            bias,
+            filtered,
+            shape,
+        })
+    }
+}
+
+/// A planned graph: tract's plan and the layers taken out of it for `dv-core`.
+pub(crate) struct Planned {
+    /// The plan (with a [`PeeledSkip`], one input more than the graph).
+    pub(crate) plan: Plan,
+    /// The trailing one-channel convolution, when peeled.
+    pub(crate) head: Option<PeeledHead>,
+    /// The first 1×1×1 convolution of the volume, when peeled.
+    pub(crate) skip: Option<PeeledSkip>,
+}
+
 /// A parsed graph with its interface checked against `model.toml`.
 pub(crate) struct Graph {
     pub(crate) file: String,
@@ -307,16 +419,17 @@ impl Graph {
         })
     }
 
-    /// Plans the graph for a padded `rows × cols` frame; with `peel_head`, a trailing
-    /// convolution [`PeeledHead::peel`] recognises is returned for `dv-core` to run instead.
+    /// Plans the graph for a padded `rows × cols` frame; with `peel`, the layers
+    /// [`PeeledHead::peel`] and [`PeeledSkip::peel`] recognise are returned for `dv-core` to
+    /// run instead.
     pub(crate) fn plan(
         &self,
         shapes: &InputShapes,
         (rows, cols): (usize, usize),
         multiple: usize,
         precision: Precision,
-        peel_head: bool,
-    ) -> Result<(Plan, Option<PeeledHead>)> {
+        peel: bool,
+    ) -> Result<Planned> {
         let err = |e| graph_err(&self.file, e);
         #[cfg(not(feature = "onnx"))]
         let _ = (shapes, multiple); // only ONNX graphs are typed per size here
@@ -347,13 +460,18 @@ impl Graph {
         } else {
             typed
         };
-        let head = if peel_head { PeeledHead::peel(&mut typed) } else { None };
+        let head = if peel { PeeledHead::peel(&mut typed) } else { None };
         if let Some(h) = &head {
             h.head()
                 .map_err(|e| graph_err(&self.file, format!("its last convolution: {e}")))?;
         }
+        let skip = if peel { PeeledSkip::peel(&mut typed) } else { None };
+        if let Some(k) = &skip {
+            k.pointwise()
+                .map_err(|e| graph_err(&self.file, format!("its 1x1x1 convolution: {e}")))?;
+        }
         let plan = typed.into_optimized().and_then(runnable).map_err(err)?;
-        Ok((plan, head))
+        Ok(Planned { plan, head, skip })
     }
 
     /// The ONNX graph typed for a padded `rows × cols` frame.

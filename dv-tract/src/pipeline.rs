@@ -4,7 +4,7 @@
 
 use crate::bundle::{Bundle, LEVELS};
 use crate::error::{Error, Result};
-use crate::graph::{self, int8_file, Graph, PeeledHead, Plan, Precision};
+use crate::graph::{self, int8_file, Graph, PeeledHead, PeeledSkip, Plan, Planned, Precision};
 use dv_core::config::Config;
 use dv_core::volume::{build, Features, VolumeData, VolumeView};
 use dv_core::{Aggregator, Grid, NoiseSource, Pcg32, Pixels, Sampler, TimeBias, Workspace};
@@ -12,7 +12,7 @@ use half::f16;
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 use tract_linalg::multithread::Executor;
-use tract_nnef::prelude::{tvec, TValue, TVec};
+use tract_nnef::prelude::{tvec, TValue, TVec, Tensor};
 
 /// A rectified RGB image, 8 bits per channel, interleaved, row-major.
 #[derive(Debug, Clone, Copy)]
@@ -43,9 +43,10 @@ pub struct Options {
     pub precision: Precision,
     /// Threads for tract's matrix products (1: the calling thread only).
     pub threads: usize,
-    /// Leave an aggregator graph's trailing one-channel 3×3×3 convolution in tract instead of
-    /// running it in `dv_core::head` (same result within f32 rounding; for comparisons).
-    pub head_in_graph: bool,
+    /// Leave every layer of the aggregator graphs in tract: a trailing one-channel 3×3×3
+    /// convolution is otherwise run by `dv_core::head` and a first 1×1×1 convolution of the
+    /// volume by `dv_core::pointwise` (same result within f32 rounding; for comparisons).
+    pub layers_in_graph: bool,
 }
 
 /// Most threads accepted by [`Options::threads`].
@@ -58,7 +59,7 @@ impl Default for Options {
             keep_steps: false,
             precision: Precision::F32,
             threads: 1,
-            head_in_graph: false,
+            layers_in_graph: false,
         }
     }
 }
@@ -82,6 +83,9 @@ pub struct Timings {
     pub regress: Duration,
     /// All aggregator heads run in `dv_core::head` (part of `base` and `passes`).
     pub head: Duration,
+    /// All aggregator skip convolutions run in `dv_core::pointwise` (part of `base` and
+    /// `passes`).
+    pub pointwise: Duration,
     /// The whole sampler (graph runs included).
     pub sampler: Duration,
     /// The whole frame.
@@ -123,8 +127,8 @@ pub struct Output {
 
 struct Plans {
     encoder: Plan,
-    base: (Plan, Option<PeeledHead>),
-    aggregator: (Plan, Option<PeeledHead>),
+    base: Planned,
+    aggregator: Planned,
 }
 
 /// A loaded bundle ready to run frames.
@@ -150,9 +154,25 @@ struct Graphs<'p> {
     passes: Vec<Duration>,
     regress_time: Duration,
     head_time: Duration,
+    pointwise_time: Duration,
 }
 
 impl Graphs<'_> {
+    /// The peeled skip convolution's output, the plan's extra last input (none if not peeled).
+    fn skip(&mut self, skip: Option<&PeeledSkip>, v: &VolumeView<'_>, w: Option<&[f32]>) -> Result<Option<TValue>> {
+        let Some(skip) = skip else { return Ok(None) };
+        let t0 = Instant::now();
+        let mix = skip.pointwise()?;
+        let bad = |e| Error::Input(format!("skip input: {e}"));
+        let mut t = Tensor::zero::<f32>(&skip.shape).map_err(bad)?;
+        let mut scratch = vec![0.0f32; dv_core::Pointwise::scratch_len(v)];
+        let filter = if skip.filtered { w } else { None };
+        let mut view = t.try_as_plain_ram_mut().map_err(bad)?;
+        mix.run(v, filter, view.as_slice_mut::<f32>().map_err(bad)?, &mut scratch)?;
+        self.pointwise_time += t0.elapsed();
+        Ok(Some(t.into()))
+    }
+
     fn volume(&self, plan: &Plan, v: &VolumeView<'_>) -> Result<TValue> {
         Ok(match v.data() {
             VolumeData::F16(d) => graph::input(plan, 0, &self.shape, d)?,
@@ -207,8 +227,10 @@ impl Aggregator for Graphs<'_> {
     fn base(&mut self, v: &VolumeView<'_>, cost: &mut [f32]) -> Result<()> {
         let t0 = Instant::now();
         let plans = self.plans;
-        let (plan, head) = &plans.base;
-        let out = graph::run(plan, self.base_file, self.executor, tvec![self.volume(plan, v)?])?;
+        let Planned { plan, head, skip } = &plans.base;
+        let mut inputs = tvec![self.volume(plan, v)?];
+        inputs.extend(self.skip(skip.as_ref(), v, None)?);
+        let out = graph::run(plan, self.base_file, self.executor, inputs)?;
         self.cost(self.base_file, head.as_ref(), out, cost)?;
         self.base_time = t0.elapsed();
         Ok(())
@@ -217,14 +239,11 @@ impl Aggregator for Graphs<'_> {
     fn filtered(&mut self, v: &VolumeView<'_>, w: &[f32], cost: &mut [f32]) -> Result<()> {
         let t0 = Instant::now();
         let plans = self.plans;
-        let (plan, head) = &plans.aggregator;
+        let Planned { plan, head, skip } = &plans.aggregator;
         let filt = graph::input(plan, 1, &[1, 1, LEVELS, self.shape[3], self.shape[4]], w)?;
-        let out = graph::run(
-            plan,
-            self.agg_file,
-            self.executor,
-            tvec![self.volume(plan, v)?, filt.into()],
-        )?;
+        let mut inputs = tvec![self.volume(plan, v)?, filt.into()];
+        inputs.extend(self.skip(skip.as_ref(), v, Some(w))?);
+        let out = graph::run(plan, self.agg_file, self.executor, inputs)?;
         self.cost(self.agg_file, head.as_ref(), out, cost)?;
         self.passes.push(t0.elapsed());
         Ok(())
@@ -401,9 +420,9 @@ impl Pipeline {
         let enc = if p == Precision::F16 { Precision::F32 } else { p };
         let [img, vol, filt] = input_shapes(m.channels);
         let size = (ph, pw);
-        let peel = !self.options.head_in_graph;
+        let peel = !self.options.layers_in_graph;
         let plans = Plans {
-            encoder: self.encoder.plan(&[img, img], size, multiple, enc, false)?.0,
+            encoder: self.encoder.plan(&[img, img], size, multiple, enc, false)?.plan,
             base: self.base.plan(&[vol], size, multiple, p, peel)?,
             aggregator: self.aggregator.plan(&[vol, filt], size, multiple, p, peel)?,
         };
@@ -472,6 +491,7 @@ impl Pipeline {
             passes: Vec::new(),
             regress_time: Duration::ZERO,
             head_time: Duration::ZERO,
+            pointwise_time: Duration::ZERO,
         }
     }
 
@@ -531,6 +551,7 @@ impl Pipeline {
         graphs.regress::<LEVELS>(&cost, f.grid, Pixels::All, &mut d, Some(&mut u))?;
         timings.regress = graphs.regress_time;
         timings.head = graphs.head_time;
+        timings.pointwise = graphs.pointwise_time;
         timings.sampler = t0.elapsed();
         let disparity = f.crop(&d);
         Ok(Output {
@@ -600,6 +621,7 @@ impl Pipeline {
         timings.passes = graphs.passes;
         timings.regress = graphs.regress_time;
         timings.head = graphs.head_time;
+        timings.pointwise = graphs.pointwise_time;
         Ok(Output {
             width: f.crop.0,
             height: f.crop.1,

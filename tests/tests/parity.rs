@@ -17,10 +17,10 @@ fn pair() -> (usize, usize, Vec<u8>, Vec<u8>) {
 #[test]
 fn graphs_match_pytorch() {
     // The aggregators' last convolution in dv-core (the default), and left in tract.
-    for head_in_graph in [false, true] {
-        println!("head in graph: {head_in_graph}");
+    for layers_in_graph in [false, true] {
+        println!("head in graph: {layers_in_graph}");
         graphs_match_pytorch_with(Options {
-            head_in_graph,
+            layers_in_graph,
             ..Options::default()
         });
     }
