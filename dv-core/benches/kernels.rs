@@ -5,7 +5,9 @@
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use dv_core::ddim::{EpsCoef, StepCoef};
 use dv_core::volume::{build, Features, Recipe};
-use dv_core::{filter, regress, twohot, Grid, Head, Map, NoiseSource, Pcg32, Schedule};
+use dv_core::{
+    filter, regress, twohot, Grid, Head, Map, NoiseSource, Pcg32, Pointwise, Schedule, VolumeData, VolumeView,
+};
 use half::f16;
 use std::hint::black_box;
 
@@ -56,6 +58,18 @@ fn kernels(c: &mut Criterion) {
     g.bench_function("head_c8", |b| {
         b.iter(|| {
             head.run(black_box(&features), (L, grid.h(), grid.w()), 0..L, &mut head_out)
+                .unwrap()
+        })
+    });
+
+    // The reference aggregators' skip conv: the f16 volume (C = 16) times W, 16 → 8 channels.
+    let (mix_w, mix_b, w_filter) = (rand(8 * 16), rand(8), rand(L * cells));
+    let mix = Pointwise::new(&mix_w, &mix_b).unwrap();
+    let view = VolumeView::new(VolumeData::F16(&vol), 16, L, grid.h(), grid.w()).unwrap();
+    let (mut mixed, mut scratch) = (vec![0.0; 8 * L * cells], vec![0.0; Pointwise::scratch_len(&view)]);
+    g.bench_function("pointwise_c16_o8_filtered", |b| {
+        b.iter(|| {
+            mix.run(black_box(&view), Some(&w_filter), &mut mixed, &mut scratch)
                 .unwrap()
         })
     });

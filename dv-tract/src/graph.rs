@@ -105,8 +105,6 @@ impl PeeledHead {
     /// returns that convolution's weights. Any other graph is left as it is (`None`).
     fn peel(model: &mut TypedModel) -> Option<PeeledHead> {
         use tract_nnef::tract_core::ops::cast::Cast;
-        use tract_nnef::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec};
-        use tract_nnef::tract_core::ops::nn::DataFormat;
         let [mut out] = model.outputs[..] else { return None };
         // An f16 plan keeps the head in f32 and casts its output back to f16: look through that
         // cast (the head's f32 cost is then used as it is, unrounded).
@@ -117,48 +115,14 @@ impl PeeledHead {
             }
         }
         let node = model.node(out.node);
-        let conv = node.op_as::<Conv>()?;
-        let spec = &conv.pool_spec;
-        let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
-        let padded_by_one = matches!(&spec.padding, PaddingSpec::Explicit(a, b)
-            if a.iter().chain(b.iter()).all(|&p| p == 1));
-        let is_head = spec.data_format == DataFormat::NCHW
-            && spec.kernel_shape[..] == [3, 3, 3]
-            && padded_by_one
-            && ones(&spec.strides)
-            && ones(&spec.dilations)
-            && spec.output_channels == 1
-            && conv.group == 1
-            && conv.q_params.is_none()
-            && conv.kernel_fmt == KernelFormat::OIHW
-            && node.inputs.len() == 3;
-        if !is_head {
+        let conv = plain_conv3d(node, 3, 1)?;
+        if conv.pool_spec.output_channels != 1 {
             return None;
         }
         let data = model.outlet_fact(node.inputs[0]).ok()?;
         let dims = data.shape.as_concrete()?;
-        // A constant, or (in an f16 plan) a constant behind casts (f32 → f16 → f32): the casts
-        // are applied to it in order, so the weights are rounded as tract would round them.
-        let konst = |i: usize| {
-            let mut outlet = node.inputs[i];
-            let mut casts = vec![];
-            let mut k = loop {
-                if let Some(k) = model.outlet_fact(outlet).ok()?.konst.clone() {
-                    break k.into_tensor();
-                }
-                let n = model.node(outlet.node);
-                casts.push(n.op_as::<Cast>()?.to);
-                let [input] = n.inputs[..] else { return None };
-                outlet = input;
-            };
-            for dt in casts.into_iter().rev() {
-                k = k.cast_to_dt(dt).ok()?.into_owned();
-            }
-            let k = k.cast_to::<f32>().ok()?;
-            Some(k.try_as_plain_ram().ok()?.as_slice::<f32>().ok()?.to_vec())
-        };
-        let (weights, bias) = (konst(1)?, konst(2)?);
-        let channels = spec.input_channels;
+        let (weights, bias) = (const_f32(model, node.inputs[1])?, const_f32(model, node.inputs[2])?);
+        let channels = conv.pool_spec.input_channels;
         if data.datum_type != f32::datum_type()
             || dims.len() != 5
             || dims[0] != 1
@@ -208,8 +172,6 @@ impl PeeledSkip {
     /// input and returns its weights. Any other graph is left as it is (`None`).
     fn peel(model: &mut TypedModel) -> Option<PeeledSkip> {
         use tract_nnef::tract_core::ops::binary::TypedBinOp;
-        use tract_nnef::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec};
-        use tract_nnef::tract_core::ops::nn::DataFormat;
         let volume = *model.inputs.first()?;
         let filter = model.inputs.get(1).copied();
         let mut sources = vec![(volume, false)];
@@ -222,39 +184,16 @@ impl PeeledSkip {
                 }
             }
         }
-        let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
         let (conv_node, filtered) = sources.iter().find_map(|&(src, filtered)| {
             model.outlet_successors(src).iter().find_map(|inlet| {
                 let n = model.node(inlet.node);
-                let conv = n.op_as::<Conv>()?;
-                let spec = &conv.pool_spec;
-                let unpadded = match &spec.padding {
-                    PaddingSpec::Valid => true,
-                    PaddingSpec::Explicit(a, b) => a.iter().chain(b.iter()).all(|&p| p == 0),
-                    _ => false,
-                };
-                let pointwise = spec.data_format == DataFormat::NCHW
-                    && spec.kernel_shape[..] == [1, 1, 1]
-                    && unpadded
-                    && ones(&spec.strides)
-                    && ones(&spec.dilations)
-                    && conv.group == 1
-                    && conv.q_params.is_none()
-                    && conv.kernel_fmt == KernelFormat::OIHW
-                    && n.inputs.len() == 3
-                    && n.inputs[0] == src;
-                pointwise.then_some((n.id, filtered))
+                (plain_conv3d(n, 1, 0).is_some() && n.inputs[0] == src).then_some((n.id, filtered))
             })
         })?;
         let node = model.node(conv_node);
-        let conv = node.op_as::<Conv>()?;
+        let conv = plain_conv3d(node, 1, 0)?;
         let (o, c) = (conv.pool_spec.output_channels, conv.pool_spec.input_channels);
-        let konst = |i: usize| {
-            let k = model.outlet_fact(node.inputs[i]).ok()?.konst.clone()?;
-            let k = k.cast_to::<f32>().ok()?;
-            Some(k.try_as_plain_ram().ok()?.as_slice::<f32>().ok()?.to_vec())
-        };
-        let (weights, bias) = (konst(1)?, konst(2)?);
+        let (weights, bias) = (const_f32(model, node.inputs[1])?, const_f32(model, node.inputs[2])?);
         let out = model.outlet_fact(OutletId::new(conv_node, 0)).ok()?;
         let shape = out.shape.as_concrete()?.to_vec();
         if out.datum_type != f32::datum_type()
@@ -280,6 +219,54 @@ impl PeeledSkip {
             shape,
         })
     }
+}
+
+/// `node`'s convolution when it is a plain float 3-D one `dv-core` can run: NCHW, a `k×k×k`
+/// kernel (OIHW), `pad` zeros on every side, stride, dilation and groups 1, and its data,
+/// weights and bias as its three inputs.
+fn plain_conv3d(node: &TypedNode, k: usize, pad: usize) -> Option<&tract_nnef::tract_core::ops::cnn::Conv> {
+    use tract_nnef::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec};
+    use tract_nnef::tract_core::ops::nn::DataFormat;
+    let conv = node.op_as::<Conv>()?;
+    let spec = &conv.pool_spec;
+    let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
+    let padding = match &spec.padding {
+        PaddingSpec::Valid => pad == 0,
+        PaddingSpec::Explicit(a, b) => a.iter().chain(b.iter()).all(|&p| p == pad),
+        _ => false,
+    };
+    let plain = spec.data_format == DataFormat::NCHW
+        && spec.kernel_shape[..] == [k, k, k]
+        && padding
+        && ones(&spec.strides)
+        && ones(&spec.dilations)
+        && conv.group == 1
+        && conv.q_params.is_none()
+        && conv.kernel_fmt == KernelFormat::OIHW
+        && node.inputs.len() == 3;
+    plain.then_some(conv)
+}
+
+/// The constant at `outlet` as f32 values: a constant, or (in an f16 plan) a constant behind
+/// casts (f32 → f16 → f32), the casts applied to it in order so the values are rounded as
+/// tract would round them.
+fn const_f32(model: &TypedModel, mut outlet: OutletId) -> Option<Vec<f32>> {
+    use tract_nnef::tract_core::ops::cast::Cast;
+    let mut casts = vec![];
+    let mut k = loop {
+        if let Some(k) = model.outlet_fact(outlet).ok()?.konst.clone() {
+            break k.into_tensor();
+        }
+        let n = model.node(outlet.node);
+        casts.push(n.op_as::<Cast>()?.to);
+        let [input] = n.inputs[..] else { return None };
+        outlet = input;
+    };
+    for dt in casts.into_iter().rev() {
+        k = k.cast_to_dt(dt).ok()?.into_owned();
+    }
+    let k = k.cast_to::<f32>().ok()?;
+    Some(k.try_as_plain_ram().ok()?.as_slice::<f32>().ok()?.to_vec())
 }
 
 /// A planned graph: tract's plan and the layers taken out of it for `dv-core`.
