@@ -211,9 +211,7 @@ impl Graphs<'_> {
                         s.spawn(move || head.run(x, dims, planes, c))
                     })
                     .collect();
-                // A panic in a band is a bug in dv-core: pass it on rather than hide it.
-                jobs.into_iter()
-                    .try_for_each(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                join_bands(jobs)
             })
         };
         self.head_time += t0.elapsed();
@@ -281,14 +279,21 @@ impl Aggregator for Graphs<'_> {
                         s.spawn(move || dv_core::regress::regress_rows::<L>(cost, grid, pixels, rows, d, u))
                     })
                     .collect();
-                // A panic in a band is a bug in dv-core: pass it on rather than hide it.
-                jobs.into_iter()
-                    .try_for_each(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                join_bands(jobs)
             })
         };
         self.regress_time += t0.elapsed();
         r
     }
+}
+
+/// Waits for every band of a `dv-core` kernel split across threads; the first error wins. A
+/// panic in a band is a bug in dv-core: it is passed on rather than hidden.
+fn join_bands(
+    jobs: Vec<std::thread::ScopedJoinHandle<'_, std::result::Result<(), dv_core::Error>>>,
+) -> std::result::Result<(), dv_core::Error> {
+    jobs.into_iter()
+        .try_for_each(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
 }
 
 /// The graphs' input shapes for `channels`: the images `[1,3,H,W]`, the volume
