@@ -115,6 +115,7 @@ fn child(a: &BenchArgs) -> Result<ExitCode> {
         "regress_ms": stage(&|t| ms(t.regress)),
         "head_ms": stage(&|t| ms(t.head)),
         "pointwise_ms": stage(&|t| ms(t.pointwise)),
+        "down_ms": stage(&|t| ms(t.down)),
         "frame_ms": stage(&|t| ms(t.total)),
         "peak_rss_mb": peak_rss_mb(),
     });

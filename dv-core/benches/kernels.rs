@@ -6,7 +6,7 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use dv_core::ddim::{EpsCoef, StepCoef};
 use dv_core::volume::{build, Features, Recipe};
 use dv_core::{
-    filter, regress, twohot, Grid, Head, Map, NoiseSource, Pcg32, Pointwise, Schedule, VolumeData, VolumeView,
+    filter, regress, twohot, Down, Grid, Head, Map, NoiseSource, Pcg32, Pointwise, Schedule, VolumeData, VolumeView,
 };
 use half::f16;
 use std::hint::black_box;
@@ -69,8 +69,27 @@ fn kernels(c: &mut Criterion) {
     let (mut mixed, mut scratch) = (vec![0.0; 8 * L * cells], vec![0.0; Pointwise::scratch_len(&view)]);
     g.bench_function("pointwise_c16_o8_filtered", |b| {
         b.iter(|| {
-            mix.run(black_box(&view), Some(&w_filter), &mut mixed, &mut scratch)
+            mix.run(black_box(&view), Some(&w_filter), 0..8, &mut mixed, &mut scratch)
                 .unwrap()
+        })
+    });
+
+    // The reference aggregators' first strided conv: the f16 volume times W, 16 → 16 channels.
+    let (down_w, down_b) = (rand(16 * 16 * 27), rand(16));
+    let down = Down::new(&down_w, &down_b).unwrap();
+    let (lo, ho, wo) = Down::output_dims(&view);
+    let mut strided = vec![0.0; 16 * lo * ho * wo];
+    let mut down_scratch = vec![0.0; Down::scratch_len(&view)];
+    g.bench_function("down_c16_o16_filtered", |b| {
+        b.iter(|| {
+            down.run(
+                black_box(&view),
+                Some(&w_filter),
+                0..16,
+                &mut strided,
+                &mut down_scratch,
+            )
+            .unwrap()
         })
     });
 

@@ -45,12 +45,13 @@
 //! ```
 //!
 //! Modules follow the paper's concepts: [`schedule`], [`twohot`], [`filter`], [`ddim`],
-//! [`renewal`], [`integrate`], [`regress`], [`head`], [`pointwise`], [`volume`], [`noise`], [`metrics`], and the loop
+//! [`renewal`], [`integrate`], [`regress`], [`down`], [`head`], [`pointwise`], [`volume`], [`noise`], [`metrics`], and the loop
 //! in [`sampler`], configured by [`config`].
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
 
 pub mod config;
 pub mod ddim;
+pub mod down;
 pub mod error;
 pub mod filter;
 pub mod grid;
@@ -69,6 +70,7 @@ pub mod volume;
 pub mod workspace;
 
 pub use config::{Config, EpsFrom, Preset, Start};
+pub use down::Down;
 pub use error::{Error, SampleError};
 pub use filter::TimeBias;
 pub use grid::{Grid, Map, Pixels, DOWNSAMPLE};

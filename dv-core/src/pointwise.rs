@@ -18,13 +18,14 @@
 //! let v = VolumeView::new(VolumeData::F32(&data), 2, 1, 2, 2)?;
 //! let mut out = [0.0f32; 4];
 //! let mut scratch = vec![0.0f32; Pointwise::scratch_len(&v)];
-//! mix.run(&v, None, &mut out, &mut scratch)?;
+//! mix.run(&v, None, 0..1, &mut out, &mut scratch)?;
 //! assert_eq!(out, [1.5, 3.5, 5.5, 7.5]);
 //! # Ok::<(), dv_core::Error>(())
 //! ```
 
 use crate::error::{check_len, Error};
 use crate::volume::{VolumeData, VolumeView};
+use core::ops::Range;
 
 /// The weights (`[O][C]`, output-channel major) and biases (`[O]`) of a 1×1×1 convolution.
 #[derive(Debug, Clone, Copy)]
@@ -61,12 +62,15 @@ impl<'a> Pointwise<'a> {
     }
 
     /// `out[o][l][y][x] = bias[o] + Σ_c weights[o][c] · V[c][l][y][x] (· W[l][y][x])`, the sum
-    /// in channel order, for `out` of `O·L·h·w` values; `filter` (`L·h·w`) is `W`, multiplied
-    /// into each input value first (as the graph's product `V ⊙ W` is).
+    /// in channel order, for the output channels `outputs` (all of them: `0..O`; `out` holds
+    /// exactly those, `outputs.len()·L·h·w` values); `filter` (`L·h·w`) is `W`, multiplied
+    /// into each input value first (as the graph's product `V ⊙ W` is). Any split of the
+    /// output channels (one band per thread) gives bit-identical values.
     pub fn run(
         &self,
         v: &VolumeView<'_>,
         filter: Option<&[f32]>,
+        outputs: Range<usize>,
         out: &mut [f32],
         scratch: &mut [f32],
     ) -> Result<(), Error> {
@@ -78,10 +82,17 @@ impl<'a> Pointwise<'a> {
         if let Some(f) = filter {
             check_len("filter", f.len(), volume)?;
         }
-        check_len("pointwise output", out.len(), self.outputs() * volume)?;
+        if outputs.start > outputs.end || outputs.end > self.outputs() {
+            return Err(Error::Dimensions("pointwise output channels out of range"));
+        }
+        check_len("pointwise output", out.len(), outputs.len() * volume)?;
         check_len("pointwise scratch", scratch.len(), Self::scratch_len(v))?;
+        let (weights, bias) = (
+            &self.weights[outputs.start * channels..outputs.end * channels],
+            &self.bias[outputs],
+        );
         mix_any(Job {
-            mix: *self,
+            mix: Pointwise { weights, bias },
             v,
             filter,
             out,
@@ -166,7 +177,7 @@ mod tests {
             let v = VolumeView::new(data, c, l, h, w).unwrap();
             let mut out = vec![0.0f32; 2 * n];
             let mut scratch = vec![0.0f32; Pointwise::scratch_len(&v)];
-            mix.run(&v, filt, &mut out, &mut scratch).unwrap();
+            mix.run(&v, filt, 0..2, &mut out, &mut scratch).unwrap();
             for o in 0..2 {
                 for i in 0..n {
                     let f = filt.map_or(1.0, |f| f64::from(f[i]));
@@ -179,6 +190,29 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn channel_bands_are_bit_identical() {
+        let (c, l, h, w) = (4, 3, 2, 7);
+        let n = l * h * w;
+        let vals: Vec<f32> = (0..c * n).map(|i| ((i * 13) % 17) as f32 * 0.37 - 2.0).collect();
+        let weights: Vec<f32> = (0..5 * c).map(|i| (i as f32 * 0.71).sin()).collect();
+        let bias = [0.3, -0.1, 0.7, 0.0, 1.1];
+        let mix = Pointwise::new(&weights, &bias).unwrap();
+        let v = VolumeView::new(VolumeData::F32(&vals), c, l, h, w).unwrap();
+        let mut scratch = vec![0.0f32; Pointwise::scratch_len(&v)];
+        let mut whole = vec![0.0f32; 5 * n];
+        mix.run(&v, None, 0..5, &mut whole, &mut scratch).unwrap();
+        let mut banded = vec![0.0f32; 5 * n];
+        let (a, b) = banded.split_at_mut(2 * n);
+        mix.run(&v, None, 0..2, a, &mut scratch).unwrap();
+        mix.run(&v, None, 2..5, b, &mut scratch).unwrap();
+        assert_eq!(whole, banded);
+        assert!(matches!(
+            mix.run(&v, None, 4..6, &mut whole[..2 * n], &mut scratch),
+            Err(Error::Dimensions(_))
+        ));
     }
 
     #[test]
@@ -198,20 +232,20 @@ mod tests {
         let mut scratch = [0.0f32; 6];
         let mut out = [0.0f32; 6];
         assert!(matches!(
-            mix.run(&v, None, &mut out[..5], &mut scratch),
+            mix.run(&v, None, 0..1, &mut out[..5], &mut scratch),
             Err(Error::BufferSize { .. })
         ));
         assert!(matches!(
-            mix.run(&v, Some(&[1.0; 5]), &mut out, &mut scratch),
+            mix.run(&v, Some(&[1.0; 5]), 0..1, &mut out, &mut scratch),
             Err(Error::BufferSize { .. })
         ));
         assert!(matches!(
-            mix.run(&v, None, &mut out, &mut scratch[..5]),
+            mix.run(&v, None, 0..1, &mut out, &mut scratch[..5]),
             Err(Error::BufferSize { .. })
         ));
         let one = VolumeView::new(VolumeData::F32(&data[..6]), 1, 1, 2, 3).unwrap();
         assert!(matches!(
-            mix.run(&one, None, &mut out, &mut scratch[..3]),
+            mix.run(&one, None, 0..1, &mut out, &mut scratch[..3]),
             Err(Error::Dimensions(_))
         ));
     }

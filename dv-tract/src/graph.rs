@@ -115,7 +115,7 @@ impl PeeledHead {
             }
         }
         let node = model.node(out.node);
-        let conv = plain_conv3d(node, 3, 1)?;
+        let conv = plain_conv3d(node, 3, 1, 1)?;
         if conv.pool_spec.output_channels != 1 {
             return None;
         }
@@ -144,92 +144,260 @@ enum Source {
     Nnef(HashMap<(usize, usize), TypedModel>),
 }
 
-/// A graph's first 1×1×1 convolution of the volume (or of the filtered volume `V ⊙ W`), taken
-/// out of the plan to run in `dv_core::pointwise`: tract packs the whole f32 volume into its
-/// matrix-panel layout for it (59 MB and 55 ms at 640×480 for a 28 ms product, and the graph
-/// run's memory peak). Its output becomes an extra last input of the plan.
+/// Which `dv-core` kernel computes a peeled layer of the volume.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum FirstLayer {
+    /// A 1×1×1 convolution, `dv_core::pointwise`: tract packs the whole f32 volume into its
+    /// matrix-panel layout for it (59 MB and 55 ms at 640×480 for a 28 ms product).
+    Pointwise,
+    /// A stride-2 3×3×3 convolution with zero padding 1, `dv_core::down`: in tract it needs
+    /// the f32 volume, `V ⊙ W` and a padded copy (63 MB), ~90 ms a pass at 640×480.
+    Down,
+}
+
+/// A convolution of the volume (or of the filtered volume `V ⊙ W`) taken out of the plan to
+/// run in `dv-core` from the stored f16 volume; its output becomes an extra plan input. When
+/// every use of the volume is peeled, the plan takes neither the volume nor the filter.
 #[derive(Debug, Clone)]
-pub(crate) struct PeeledSkip {
-    /// `[O][C]`.
+pub(crate) struct PeeledInput {
+    /// The kernel that computes it.
+    pub(crate) layer: FirstLayer,
+    /// `[O][C]` (pointwise) or `[O][C][3][3][3]` (down).
     pub(crate) weights: Vec<f32>,
     /// `[O]`.
     pub(crate) bias: Vec<f32>,
     /// Whether it takes `V ⊙ W` (the graph's product of its two inputs) rather than `V`.
     pub(crate) filtered: bool,
-    /// The new input's shape, `[1, O, L, h, w]`.
+    /// The new input's shape (`[1, O, L', h', w']`, or `[1, O, L·h·w]` for a matrix-product
+    /// pointwise layer of a decluttered NNEF graph).
     pub(crate) shape: Vec<usize>,
 }
 
-impl PeeledSkip {
-    /// The `dv-core` view of it.
+/// What feeds one input of a plan.
+#[derive(Debug, Clone)]
+pub(crate) enum Feed {
+    /// The graph's own input of this index (for aggregators: 0 the volume, 1 the filter).
+    Input(usize),
+    /// A layer `dv-core` computes from the volume.
+    Layer(PeeledInput),
+}
+
+impl Feed {
+    /// Each of a model's own inputs fed as it is.
+    fn inputs(model: &TypedModel) -> Vec<Feed> {
+        (0..model.inputs.len()).map(Feed::Input).collect()
+    }
+}
+
+impl PeeledInput {
+    /// The `dv-core` pointwise view of it.
     pub(crate) fn pointwise(&self) -> std::result::Result<dv_core::Pointwise<'_>, dv_core::Error> {
         dv_core::Pointwise::new(&self.weights, &self.bias)
     }
 
-    /// Finds an f32 1×1×1 convolution (stride, dilation and groups 1, no padding, constant
-    /// weights and bias, batch 1) whose data is the model's first input, or the product of its
-    /// first two inputs (the volume and the filter); replaces its output by a new last model
-    /// input and returns its weights. Any other graph is left as it is (`None`).
-    fn peel(model: &mut TypedModel) -> Option<PeeledSkip> {
-        use tract_nnef::tract_core::ops::binary::TypedBinOp;
-        let volume = *model.inputs.first()?;
-        let filter = model.inputs.get(1).copied();
-        let mut sources = vec![(volume, false)];
-        if let Some(filter) = filter {
-            for inlet in model.outlet_successors(volume) {
-                let n = model.node(inlet.node);
-                let pair = n.inputs[..] == [volume, filter] || n.inputs[..] == [filter, volume];
-                if pair && n.op_as::<TypedBinOp>().is_some_and(|b| b.0.name() == "Mul") {
-                    sources.push((OutletId::new(n.id, 0), true));
-                }
-            }
+    /// The `dv-core` strided view of it.
+    pub(crate) fn down(&self) -> std::result::Result<dv_core::Down<'_>, dv_core::Error> {
+        dv_core::Down::new(&self.weights, &self.bias)
+    }
+
+    /// Checks the weights once at plan time.
+    fn check(&self) -> std::result::Result<(), dv_core::Error> {
+        match self.layer {
+            FirstLayer::Pointwise => self.pointwise().map(drop),
+            FirstLayer::Down => self.down().map(drop),
         }
-        let (conv_node, filtered) = sources.iter().find_map(|&(src, filtered)| {
-            model.outlet_successors(src).iter().find_map(|inlet| {
-                let n = model.node(inlet.node);
-                (plain_conv3d(n, 1, 0).is_some() && n.inputs[0] == src).then_some((n.id, filtered))
-            })
-        })?;
-        let node = model.node(conv_node);
-        let conv = plain_conv3d(node, 1, 0)?;
+    }
+
+    /// Replaces, while it finds one, an f32 convolution `dv-core` can compute whose data is
+    /// the volume (input 0) or its product with the filter (input 1) by a new last model input
+    /// (a 1×1×1 one, stride 1, or a 3×3×3 one, stride 2, zero padding 1; dilation and groups
+    /// 1, constant weights and bias, batch 1; in decluttered NNEF graphs a 1×1×1 one is a
+    /// reshape, matrix product and bias add). Then drops the inputs no output needs any more.
+    /// Returns what feeds each input of the model, in order.
+    fn peel(model: &mut TypedModel) -> TractResult<Vec<Feed>> {
+        let mut feeds = Feed::inputs(model);
+        let (Some(&volume), filter) = (model.inputs.first(), model.inputs.get(1).copied()) else {
+            return Ok(feeds);
+        };
+        // Peeled layers stay in the model, unused, until tract prunes them: skip them here.
+        let mut peeled_nodes = vec![];
+        loop {
+            let mut sources: Vec<(OutletId, bool)> =
+                same_values(model, volume).into_iter().map(|o| (o, false)).collect();
+            if let Some(filter) = filter {
+                sources.extend(filtered(model, volume, filter).into_iter().map(|o| (o, true)));
+            }
+            let found = sources.iter().find_map(|&(src, filtered)| {
+                model.outlet_successors(src).iter().find_map(|inlet| {
+                    let node = model.node(inlet.node);
+                    (node.inputs[0] == src && !peeled_nodes.contains(&node.id))
+                        .then(|| Self::conv(model, node, filtered).or_else(|| Self::einsum(model, node, filtered)))
+                        .flatten()
+                        .map(|(p, out)| (p, node.id, out))
+                })
+            });
+            let Some((peeled, first, out)) = found else { break };
+            peeled_nodes.push(first);
+            let fact = model.outlet_fact(out)?.clone();
+            let successors = model.outlet_successors(out).to_vec();
+            let name = format!("{}.dv_core", model.node(out.node).name);
+            let input = model.add_source(name, fact)?;
+            for inlet in successors {
+                model.add_edge(input, inlet)?;
+            }
+            feeds.push(Feed::Layer(peeled));
+        }
+        // A plan must be fed every input it has: drop those no output depends on now.
+        let order = model.eval_order()?;
+        let keep: Vec<bool> = model.inputs.iter().map(|i| order.contains(&i.node)).collect();
+        let mut keep_it = keep.iter();
+        model.inputs.retain(|_| *keep_it.next().unwrap_or(&true));
+        let mut keep_it = keep.iter();
+        feeds.retain(|_| *keep_it.next().unwrap_or(&true));
+        Ok(feeds)
+    }
+
+    /// A plain convolution of `node` (data from the volume), with the outlet it replaces.
+    fn conv(model: &TypedModel, node: &TypedNode, filtered: bool) -> Option<(PeeledInput, OutletId)> {
+        let (layer, conv) = if let Some(c) = plain_conv3d(node, 1, 0, 1) {
+            (FirstLayer::Pointwise, c)
+        } else {
+            (FirstLayer::Down, plain_conv3d(node, 3, 1, 2)?)
+        };
         let (o, c) = (conv.pool_spec.output_channels, conv.pool_spec.input_channels);
+        let taps = if layer == FirstLayer::Down {
+            dv_core::head::TAPS
+        } else {
+            1
+        };
         let (weights, bias) = (const_f32(model, node.inputs[1])?, const_f32(model, node.inputs[2])?);
-        let out = model.outlet_fact(OutletId::new(conv_node, 0)).ok()?;
-        let shape = out.shape.as_concrete()?.to_vec();
-        if out.datum_type != f32::datum_type()
-            || shape.len() != 5
-            || shape[0] != 1
-            || shape[1] != o
-            || weights.len() != o * c
-            || bias.len() != o
-        {
+        let out = OutletId::new(node.id, 0);
+        let shape = f32_shape(model, out)?;
+        let ok = weights.len() == o * c * taps && bias.len() == o && shape.len() == 5 && shape[..2] == [1, o];
+        ok.then_some((
+            PeeledInput {
+                layer,
+                weights,
+                bias,
+                filtered,
+                shape,
+            },
+            out,
+        ))
+    }
+
+    /// A decluttered 1×1×1 convolution from `node` on: a reshape of the data `[1,C,L,h,w]` to
+    /// `[1,C,L·h·w]`, a product `amk,akn->amn` with constant weights `[1,O,C]`, (a no-op cast,)
+    /// an add of a constant bias `[1,O,1]`; the bias add's output is replaced.
+    fn einsum(model: &TypedModel, node: &TypedNode, filtered: bool) -> Option<(PeeledInput, OutletId)> {
+        use tract_nnef::tract_core::ops::{binary::TypedBinOp, change_axes::AxisOp, einsum::EinSum};
+        let data = f32_shape(model, node.inputs[0])?;
+        let merged = f32_shape(model, OutletId::new(node.id, 0))?;
+        let c = *data.get(1)?;
+        if !node.op_is::<AxisOp>() || data.len() != 5 || merged != [1, c, data[2..].iter().product()] {
             return None;
         }
-        let fact = out.clone();
-        let successors = model.outlet_successors(OutletId::new(conv_node, 0)).to_vec();
-        let name = format!("{}.dv_core_pointwise", node.name);
-        let input = model.add_source(name, fact).ok()?;
-        for inlet in successors {
-            model.add_edge(input, inlet).ok()?;
+        let only = |outlet: OutletId| match model.outlet_successors(outlet) {
+            [inlet] => Some(model.node(inlet.node)),
+            _ => None,
+        };
+        let product = only(OutletId::new(node.id, 0))?;
+        let einsum = product.op_as::<EinSum>()?;
+        let weights = const_f32(model, product.inputs[0])?;
+        let plain = einsum.q_params.is_none() && einsum.axes.to_string() == "amk,akn->amn";
+        let shape = f32_shape(model, OutletId::new(product.id, 0))?;
+        let o = *shape.get(1)?;
+        if !plain || product.inputs[1] != OutletId::new(node.id, 0) || weights.len() != o * c {
+            return None;
         }
-        Some(PeeledSkip {
-            weights,
-            bias,
-            filtered,
-            shape,
-        })
+        let mut add = only(OutletId::new(product.id, 0))?;
+        if same_values(model, OutletId::new(product.id, 0)).contains(&OutletId::new(add.id, 0)) {
+            add = only(OutletId::new(add.id, 0))?;
+        }
+        let is_add = add.op_as::<TypedBinOp>().is_some_and(|b| b.0.name() == "Add");
+        let bias_at = add
+            .inputs
+            .iter()
+            .position(|i| i.node != product.id && model.outlet_fact(*i).is_ok_and(|f| f.konst.is_some()))?;
+        let bias = const_f32(model, add.inputs[bias_at])?;
+        let bias_shape = model
+            .outlet_fact(add.inputs[bias_at])
+            .ok()?
+            .shape
+            .as_concrete()?
+            .to_vec();
+        let out = OutletId::new(add.id, 0);
+        if !is_add || bias_shape != [1, o, 1] || f32_shape(model, out)? != shape {
+            return None;
+        }
+        Some((
+            PeeledInput {
+                layer: FirstLayer::Pointwise,
+                weights,
+                bias,
+                filtered,
+                shape,
+            },
+            out,
+        ))
     }
 }
 
+/// The concrete shape at `outlet` when it holds f32 values.
+fn f32_shape(model: &TypedModel, outlet: OutletId) -> Option<Vec<usize>> {
+    let fact = model.outlet_fact(outlet).ok()?;
+    (fact.datum_type == f32::datum_type()).then(|| fact.shape.as_concrete().map(<[usize]>::to_vec))?
+}
+
+/// `outlet` and the outputs of the casts to its own type (no-ops NNEF graphs have) after it.
+fn same_values(model: &TypedModel, outlet: OutletId) -> Vec<OutletId> {
+    use tract_nnef::tract_core::ops::cast::Cast;
+    let mut all = vec![outlet];
+    let mut i = 0;
+    while let Some(&o) = all.get(i) {
+        let dt = model.outlet_fact(o).map(|f| f.datum_type).ok();
+        for inlet in model.outlet_successors(o) {
+            let n = model.node(inlet.node);
+            if n.op_as::<Cast>().is_some_and(|c| Some(c.to) == dt) {
+                all.push(OutletId::new(n.id, 0));
+            }
+        }
+        i += 1;
+    }
+    all
+}
+
+/// The outputs of the products `V ⊙ W` of the volume and the filter (through no-op casts).
+fn filtered(model: &TypedModel, volume: OutletId, filter: OutletId) -> Vec<OutletId> {
+    use tract_nnef::tract_core::ops::binary::TypedBinOp;
+    let (vs, fs) = (same_values(model, volume), same_values(model, filter));
+    let mut out = vec![];
+    for &v in &vs {
+        for inlet in model.outlet_successors(v) {
+            let n = model.node(inlet.node);
+            let pair = matches!(n.inputs[..], [a, b] if (a == v && fs.contains(&b)) || (b == v && fs.contains(&a)));
+            if pair && n.op_as::<TypedBinOp>().is_some_and(|b| b.0.name() == "Mul") {
+                out.extend(same_values(model, OutletId::new(n.id, 0)));
+            }
+        }
+    }
+    out
+}
+
 /// `node`'s convolution when it is a plain float 3-D one `dv-core` can run: NCHW, a `k×k×k`
-/// kernel (OIHW), `pad` zeros on every side, stride, dilation and groups 1, and its data,
-/// weights and bias as its three inputs.
-fn plain_conv3d(node: &TypedNode, k: usize, pad: usize) -> Option<&tract_nnef::tract_core::ops::cnn::Conv> {
+/// kernel (OIHW), `pad` zeros on every side, `stride` on every axis, dilation and groups 1,
+/// and its data, weights and bias as its three inputs.
+fn plain_conv3d(
+    node: &TypedNode,
+    k: usize,
+    pad: usize,
+    stride: usize,
+) -> Option<&tract_nnef::tract_core::ops::cnn::Conv> {
     use tract_nnef::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec};
     use tract_nnef::tract_core::ops::nn::DataFormat;
     let conv = node.op_as::<Conv>()?;
     let spec = &conv.pool_spec;
-    let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
+    let all = |v: &Option<TVec<usize>>, n: usize| v.as_ref().map_or(n == 1, |v| v.iter().all(|&d| d == n));
     let padding = match &spec.padding {
         PaddingSpec::Valid => pad == 0,
         PaddingSpec::Explicit(a, b) => a.iter().chain(b.iter()).all(|&p| p == pad),
@@ -238,8 +406,8 @@ fn plain_conv3d(node: &TypedNode, k: usize, pad: usize) -> Option<&tract_nnef::t
     let plain = spec.data_format == DataFormat::NCHW
         && spec.kernel_shape[..] == [k, k, k]
         && padding
-        && ones(&spec.strides)
-        && ones(&spec.dilations)
+        && all(&spec.strides, stride)
+        && all(&spec.dilations, 1)
         && conv.group == 1
         && conv.q_params.is_none()
         && conv.kernel_fmt == KernelFormat::OIHW
@@ -271,12 +439,13 @@ fn const_f32(model: &TypedModel, mut outlet: OutletId) -> Option<Vec<f32>> {
 
 /// A planned graph: tract's plan and the layers taken out of it for `dv-core`.
 pub(crate) struct Planned {
-    /// The plan (with a [`PeeledSkip`], one input more than the graph).
+    /// The plan.
     pub(crate) plan: Plan,
     /// The trailing one-channel convolution, when peeled.
     pub(crate) head: Option<PeeledHead>,
-    /// The first 1×1×1 convolution of the volume, when peeled.
-    pub(crate) skip: Option<PeeledSkip>,
+    /// What feeds each plan input, in order (the graph's inputs, less those whose every use
+    /// was peeled, then the peeled layers' outputs).
+    pub(crate) feeds: Vec<Feed>,
 }
 
 /// A parsed graph with its interface checked against `model.toml`.
@@ -407,7 +576,7 @@ impl Graph {
     }
 
     /// Plans the graph for a padded `rows × cols` frame; with `peel`, the layers
-    /// [`PeeledHead::peel`] and [`PeeledSkip::peel`] recognise are returned for `dv-core` to
+    /// [`PeeledHead::peel`] and [`PeeledInput::peel`] recognise are returned for `dv-core` to
     /// run instead.
     pub(crate) fn plan(
         &self,
@@ -452,13 +621,19 @@ impl Graph {
             h.head()
                 .map_err(|e| graph_err(&self.file, format!("its last convolution: {e}")))?;
         }
-        let skip = if peel { PeeledSkip::peel(&mut typed) } else { None };
-        if let Some(k) = &skip {
-            k.pointwise()
-                .map_err(|e| graph_err(&self.file, format!("its 1x1x1 convolution: {e}")))?;
+        let feeds = if peel {
+            PeeledInput::peel(&mut typed).map_err(err)?
+        } else {
+            Feed::inputs(&typed)
+        };
+        for feed in &feeds {
+            if let Feed::Layer(p) = feed {
+                p.check()
+                    .map_err(|e| graph_err(&self.file, format!("a convolution of its volume: {e}")))?;
+            }
         }
         let plan = typed.into_optimized().and_then(runnable).map_err(err)?;
-        Ok(Planned { plan, head, skip })
+        Ok(Planned { plan, head, feeds })
     }
 
     /// The ONNX graph typed for a padded `rows × cols` frame.
@@ -663,4 +838,56 @@ pub(crate) fn input<T: Datum + Copy>(plan: &Plan, i: usize, shape: &[usize], dat
     t.cast_to_dt(dt)
         .map(|c| c.into_owned())
         .map_err(|e| Error::Input(format!("tensor {shape:?} to {dt:?}: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::input_shapes;
+
+    /// What feeds the shipped aggregators' plans at a padded 320×128 (a size the NNEF bundle
+    /// holds): with the layers peeled, the volume convolutions' outputs only.
+    fn feeds(dir: &str, peel: bool) -> Vec<Vec<Feed>> {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../models")
+            .join(dir);
+        let bundle = Bundle::load(path).expect("bundle");
+        let m = bundle.manifest().clone();
+        let [_, vol, filt] = input_shapes(m.channels);
+        [
+            (&m.graphs.base_aggregator, &[vol][..]),
+            (&m.graphs.aggregator, &[vol, filt][..]),
+        ]
+        .into_iter()
+        .map(|(spec, shapes)| {
+            let g = Graph::parse(&bundle, spec, &spec.file).expect("graph");
+            let p = g
+                .plan(shapes, (128, 320), m.pad_multiple, Precision::F32, peel)
+                .expect("plan");
+            assert_eq!(p.plan.model().inputs.len(), p.feeds.len(), "{}", spec.file);
+            assert_eq!(p.head.is_some(), peel, "{}", spec.file);
+            p.feeds
+        })
+        .collect()
+    }
+
+    #[test]
+    fn peeled_plans_take_no_volume_onnx_and_nnef() {
+        for dir in ["bundle", "bundle-nnef"] {
+            for (graph, filtered) in feeds(dir, true).into_iter().zip([false, true]) {
+                let mut layers: Vec<_> = graph
+                    .iter()
+                    .map(|f| match f {
+                        Feed::Layer(p) => (p.layer == FirstLayer::Down, p.filtered, p.bias.len()),
+                        Feed::Input(i) => panic!("{dir}: input {i} still fed"),
+                    })
+                    .collect();
+                layers.sort();
+                assert_eq!(layers, [(false, filtered, 8), (true, filtered, 16)], "{dir}");
+            }
+            let kept = feeds(dir, false);
+            assert!(matches!(kept[0][..], [Feed::Input(0)]), "{dir}");
+            assert!(matches!(kept[1][..], [Feed::Input(0), Feed::Input(1)]), "{dir}");
+        }
+    }
 }

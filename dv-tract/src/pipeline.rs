@@ -4,7 +4,7 @@
 
 use crate::bundle::{Bundle, LEVELS};
 use crate::error::{Error, Result};
-use crate::graph::{self, int8_file, Graph, PeeledHead, PeeledSkip, Plan, Planned, Precision};
+use crate::graph::{self, int8_file, Feed, FirstLayer, Graph, PeeledHead, PeeledInput, Plan, Planned, Precision};
 use dv_core::config::Config;
 use dv_core::volume::{build, Features, VolumeData, VolumeView};
 use dv_core::{Aggregator, Grid, NoiseSource, Pcg32, Pixels, Sampler, TimeBias, Workspace};
@@ -44,8 +44,9 @@ pub struct Options {
     /// Threads for tract's matrix products (1: the calling thread only).
     pub threads: usize,
     /// Leave every layer of the aggregator graphs in tract: a trailing one-channel 3×3×3
-    /// convolution is otherwise run by `dv_core::head` and a first 1×1×1 convolution of the
-    /// volume by `dv_core::pointwise` (same result within f32 rounding; for comparisons).
+    /// convolution is otherwise run by `dv_core::head`, a 1×1×1 convolution of the volume by
+    /// `dv_core::pointwise` and a stride-2 3×3×3 one by `dv_core::down` (same result within
+    /// f32 rounding; for comparisons).
     pub layers_in_graph: bool,
 }
 
@@ -86,6 +87,9 @@ pub struct Timings {
     /// All aggregator skip convolutions run in `dv_core::pointwise` (part of `base` and
     /// `passes`).
     pub pointwise: Duration,
+    /// All aggregator first strided convolutions run in `dv_core::down` (part of `base` and
+    /// `passes`).
+    pub down: Duration,
     /// The whole sampler (graph runs included).
     pub sampler: Duration,
     /// The whole frame.
@@ -155,30 +159,76 @@ struct Graphs<'p> {
     regress_time: Duration,
     head_time: Duration,
     pointwise_time: Duration,
+    down_time: Duration,
 }
 
 impl Graphs<'_> {
-    /// The peeled skip convolution's output, the plan's extra last input (none if not peeled).
-    fn skip(&mut self, skip: Option<&PeeledSkip>, v: &VolumeView<'_>, w: Option<&[f32]>) -> Result<Option<TValue>> {
-        let Some(skip) = skip else { return Ok(None) };
-        let t0 = Instant::now();
-        let mix = skip.pointwise()?;
-        let bad = |e| Error::Input(format!("skip input: {e}"));
-        let mut t = Tensor::zero::<f32>(&skip.shape).map_err(bad)?;
-        let mut scratch = vec![0.0f32; dv_core::Pointwise::scratch_len(v)];
-        let filter = if skip.filtered { w } else { None };
-        let mut view = t.try_as_plain_ram_mut().map_err(bad)?;
-        mix.run(v, filter, view.as_slice_mut::<f32>().map_err(bad)?, &mut scratch)?;
-        self.pointwise_time += t0.elapsed();
-        Ok(Some(t.into()))
+    /// The plan's inputs: the volume, the filter and the outputs of the layers `dv-core`
+    /// computes for it, in the order of `feeds`.
+    fn inputs(&mut self, plan: &Plan, feeds: &[Feed], v: &VolumeView<'_>, w: Option<&[f32]>) -> Result<TVec<TValue>> {
+        let [_, _, levels, rows, cols] = self.shape;
+        feeds
+            .iter()
+            .enumerate()
+            .map(|(i, feed)| {
+                Ok(match (feed, w) {
+                    (Feed::Input(0), _) => match v.data() {
+                        VolumeData::F16(d) => graph::input(plan, i, &self.shape, d)?,
+                        VolumeData::F32(d) => graph::input(plan, i, &self.shape, d)?,
+                    },
+                    (Feed::Input(1), Some(w)) => graph::input(plan, i, &[1, 1, levels, rows, cols], w)?,
+                    (Feed::Input(n), _) => return Err(Error::Input(format!("aggregator graph input {n} unknown"))),
+                    (Feed::Layer(p), _) => self.layer(p, v, w)?,
+                }
+                .into())
+            })
+            .collect()
     }
 
-    fn volume(&self, plan: &Plan, v: &VolumeView<'_>) -> Result<TValue> {
-        Ok(match v.data() {
-            VolumeData::F16(d) => graph::input(plan, 0, &self.shape, d)?,
-            VolumeData::F32(d) => graph::input(plan, 0, &self.shape, d)?,
-        }
-        .into())
+    /// A peeled layer's output, in bands of output channels (one per thread; bit-identical to
+    /// one band).
+    fn layer(&mut self, p: &PeeledInput, v: &VolumeView<'_>, w: Option<&[f32]>) -> Result<Tensor> {
+        let t0 = Instant::now();
+        let bad = |e| Error::Input(format!("a peeled layer's output: {e}"));
+        let mut t = Tensor::zero::<f32>(&p.shape).map_err(bad)?;
+        let filter = if p.filtered { w } else { None };
+        let outputs = p.bias.len();
+        let mut view = t.try_as_plain_ram_mut().map_err(bad)?;
+        let out = view.as_slice_mut::<f32>().map_err(bad)?;
+        let per = outputs.div_ceil(self.threads.clamp(1, outputs.max(1)));
+        let per_output = out.len() / outputs.max(1);
+        let band = |o: usize, out: &mut [f32]| -> std::result::Result<(), dv_core::Error> {
+            let channels = o..o + out.len() / per_output.max(1);
+            match p.layer {
+                FirstLayer::Pointwise => {
+                    let mut scratch = vec![0.0f32; dv_core::Pointwise::scratch_len(v)];
+                    p.pointwise()?.run(v, filter, channels, out, &mut scratch)
+                }
+                FirstLayer::Down => {
+                    let mut scratch = vec![0.0f32; dv_core::Down::scratch_len(v)];
+                    p.down()?.run(v, filter, channels, out, &mut scratch)
+                }
+            }
+        };
+        let r = if per >= outputs || per_output == 0 {
+            band(0, out)
+        } else {
+            std::thread::scope(|s| {
+                let band = &band;
+                let jobs: Vec<_> = out
+                    .chunks_mut(per * per_output)
+                    .enumerate()
+                    .map(|(i, c)| s.spawn(move || band(i * per, c)))
+                    .collect();
+                join_bands(jobs)
+            })
+        };
+        r?;
+        *match p.layer {
+            FirstLayer::Pointwise => &mut self.pointwise_time,
+            FirstLayer::Down => &mut self.down_time,
+        } += t0.elapsed();
+        Ok(t)
     }
 
     /// The cost from a graph's output: the output itself, or the features its peeled head
@@ -225,9 +275,8 @@ impl Aggregator for Graphs<'_> {
     fn base(&mut self, v: &VolumeView<'_>, cost: &mut [f32]) -> Result<()> {
         let t0 = Instant::now();
         let plans = self.plans;
-        let Planned { plan, head, skip } = &plans.base;
-        let mut inputs = tvec![self.volume(plan, v)?];
-        inputs.extend(self.skip(skip.as_ref(), v, None)?);
+        let Planned { plan, head, feeds } = &plans.base;
+        let inputs = self.inputs(plan, feeds, v, None)?;
         let out = graph::run(plan, self.base_file, self.executor, inputs)?;
         self.cost(self.base_file, head.as_ref(), out, cost)?;
         self.base_time = t0.elapsed();
@@ -237,10 +286,8 @@ impl Aggregator for Graphs<'_> {
     fn filtered(&mut self, v: &VolumeView<'_>, w: &[f32], cost: &mut [f32]) -> Result<()> {
         let t0 = Instant::now();
         let plans = self.plans;
-        let Planned { plan, head, skip } = &plans.aggregator;
-        let filt = graph::input(plan, 1, &[1, 1, LEVELS, self.shape[3], self.shape[4]], w)?;
-        let mut inputs = tvec![self.volume(plan, v)?, filt.into()];
-        inputs.extend(self.skip(skip.as_ref(), v, Some(w))?);
+        let Planned { plan, head, feeds } = &plans.aggregator;
+        let inputs = self.inputs(plan, feeds, v, Some(w))?;
         let out = graph::run(plan, self.agg_file, self.executor, inputs)?;
         self.cost(self.agg_file, head.as_ref(), out, cost)?;
         self.passes.push(t0.elapsed());
@@ -497,6 +544,7 @@ impl Pipeline {
             regress_time: Duration::ZERO,
             head_time: Duration::ZERO,
             pointwise_time: Duration::ZERO,
+            down_time: Duration::ZERO,
         }
     }
 
@@ -557,6 +605,7 @@ impl Pipeline {
         timings.regress = graphs.regress_time;
         timings.head = graphs.head_time;
         timings.pointwise = graphs.pointwise_time;
+        timings.down = graphs.down_time;
         timings.sampler = t0.elapsed();
         let disparity = f.crop(&d);
         Ok(Output {
@@ -627,6 +676,7 @@ impl Pipeline {
         timings.regress = graphs.regress_time;
         timings.head = graphs.head_time;
         timings.pointwise = graphs.pointwise_time;
+        timings.down = graphs.down_time;
         Ok(Output {
             width: f.crop.0,
             height: f.crop.1,

@@ -1,8 +1,8 @@
 //! The aggregators' last convolution runs in `dv_core::head` when a plan ends in one (the
-//! shipped bundle's f32 and f16 plans), and their first 1×1×1 convolution of the volume in
-//! `dv_core::pointwise` when it is an f32 one (f32 plans); in tract otherwise (the int8
-//! graphs' layers are quantised) or when asked to (`Options::layers_in_graph`). Both ways give
-//! the same disparity within rounding.
+//! shipped bundle's f32 and f16 plans), and their convolutions of the volume (1×1×1 and
+//! stride-2 3×3×3) in `dv_core::pointwise` and `dv_core::down` when they are f32 ones (f32
+//! plans); in tract otherwise (the int8 graphs' layers are quantised) or when asked to
+//! (`Options::layers_in_graph`). Both ways give the same disparity within rounding.
 
 use dv_tract::dv_core::Preset;
 use dv_tract::{Bundle, Image, Options, Output, Pipeline, Precision};
@@ -37,21 +37,25 @@ fn mean_abs_diff(a: &[f32], b: &[f32]) -> f64 {
 }
 
 #[test]
-fn f32_and_f16_plans_run_the_head_in_dv_core_f32_ones_the_skip_conv_too() {
+fn f32_and_f16_plans_run_the_head_in_dv_core_f32_ones_the_volume_convs_too() {
     // f32: the same sums in another order; f16: tract also rounds its head's output to f16.
     for (precision, tolerance) in [(Precision::F32, 1e-3), (Precision::F16, 0.05)] {
         let peeled = frame(precision, false);
         let kept = frame(precision, true);
         assert!(peeled.timings.head > Duration::ZERO, "{precision}: head not peeled");
         assert_eq!(kept.timings.head, Duration::ZERO, "{precision}: head peeled when kept");
-        // The f16 plan's skip conv is an f16 one: tract keeps it.
-        let skip_peeled = peeled.timings.pointwise > Duration::ZERO;
-        assert_eq!(skip_peeled, precision == Precision::F32, "{precision}: skip conv");
-        assert_eq!(
-            kept.timings.pointwise,
-            Duration::ZERO,
-            "{precision}: skip peeled when kept"
-        );
+        // The f16 plan's convolutions of the volume are f16 ones: tract keeps them.
+        for (what, time, kept) in [
+            ("skip conv", peeled.timings.pointwise, kept.timings.pointwise),
+            ("strided conv", peeled.timings.down, kept.timings.down),
+        ] {
+            assert_eq!(
+                time > Duration::ZERO,
+                precision == Precision::F32,
+                "{precision}: {what}"
+            );
+            assert_eq!(kept, Duration::ZERO, "{precision}: {what} peeled when kept");
+        }
         let d = mean_abs_diff(&peeled.disparity, &kept.disparity);
         assert!(d < tolerance, "{precision}: mean |Δ| {d} px");
         assert!(peeled.disparity.iter().all(|v| v.is_finite()));
@@ -61,5 +65,8 @@ fn f32_and_f16_plans_run_the_head_in_dv_core_f32_ones_the_skip_conv_too() {
 #[test]
 fn int8_plans_keep_their_quantised_layers() {
     let t = frame(Precision::Int8, false).timings;
-    assert_eq!((t.head, t.pointwise), (Duration::ZERO, Duration::ZERO));
+    assert_eq!(
+        (t.head, t.pointwise, t.down),
+        (Duration::ZERO, Duration::ZERO, Duration::ZERO)
+    );
 }

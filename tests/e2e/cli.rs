@@ -342,39 +342,35 @@ fn model_info_check_convert_and_nnef_inference() {
     assert!(nnef.join("aggregator.160x64.nnef.tgz").is_file());
     let tgz = t.path().join("nnef.tgz");
     ok(&["model", "convert", s(&bundle_dir()), s(&tgz), "--size", "160x64,64x64"]);
-    // With every layer in tract the NNEF graphs give the ONNX result bit for bit (tract plans
-    // the same ops either way). By default an ONNX graph's skip conv runs in dv-core, while the
-    // NNEF graphs (decluttered at conversion) hold it as a matrix product tract keeps: the same
-    // disparity within rounding.
+    // NNEF graphs give the ONNX result bit for bit, with every layer in tract (tract plans the
+    // same ops either way) and by default (dv-core finds the same layers in the decluttered
+    // NNEF graphs, where the skip conv is a matrix product); both within rounding of the
+    // in-process pipeline.
     let (l, r, _) = frame(0);
     let want = direct(&l, &r, Some(default_preset()), 0);
-    let onnx_in_tract = t.path().join("o.pfm");
-    ok(&["infer", s(&l), s(&r), "-o", s(&onnx_in_tract), "--layers-in-graph"]);
-    let onnx_in_tract = read_pfm(&onnx_in_tract).2;
-    for m in [&nnef, &tgz] {
-        let out = t.path().join("n.pfm");
-        ok(&[
-            "infer",
-            s(&l),
-            s(&r),
-            "-o",
-            s(&out),
-            "--model",
-            s(m),
-            "--layers-in-graph",
-        ]);
-        assert_eq!(read_pfm(&out).2, onnx_in_tract, "NNEF bundle {}", m.display());
-        ok(&["infer", s(&l), s(&r), "-o", s(&out), "--model", s(m)]);
-        let got = read_pfm(&out).2;
-        assert_eq!(got.len(), want.len());
-        let mean = got
-            .iter()
-            .zip(&want)
-            .map(|(a, b)| f64::from((a - b).abs()))
-            .sum::<f64>()
-            / want.len() as f64;
-        assert!(mean < 1e-3, "NNEF bundle {}: mean |Δ| {mean} px", m.display());
-        std::fs::remove_file(&out).unwrap();
+    for layers in [&["--layers-in-graph"][..], &[]] {
+        let onnx = t.path().join("o.pfm");
+        ok(&[&["infer", s(&l), s(&r), "-o", s(&onnx)][..], layers].concat());
+        let onnx = read_pfm(&onnx).2;
+        for m in [&nnef, &tgz] {
+            let out = t.path().join("n.pfm");
+            ok(&[&["infer", s(&l), s(&r), "-o", s(&out), "--model", s(m)][..], layers].concat());
+            let got = read_pfm(&out).2;
+            assert_eq!(got, onnx, "NNEF bundle {} {layers:?}", m.display());
+            assert_eq!(got.len(), want.len());
+            let mean = got
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| f64::from((a - b).abs()))
+                .sum::<f64>()
+                / want.len() as f64;
+            assert!(
+                mean < 1e-3,
+                "NNEF bundle {} {layers:?}: mean |Δ| {mean} px",
+                m.display()
+            );
+            std::fs::remove_file(&out).unwrap();
+        }
     }
     // A size the NNEF bundle was not converted for is a clear error.
     let small = t.path().join("small.png");
