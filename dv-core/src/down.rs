@@ -29,7 +29,7 @@
 
 use crate::error::{check_len, Error};
 use crate::head::TAPS;
-use crate::volume::{VolumeData, VolumeView};
+use crate::volume::VolumeView;
 use core::ops::Range;
 
 /// The weights (`[O][C][3][3][3]`, depth then rows then columns) and biases (`[O]`) of a
@@ -180,17 +180,7 @@ fn rows_loop(job: Job<'_, '_>) {
                     row.fill(0.0);
                     continue;
                 };
-                let at = l * cells + y * w;
-                let src = c * levels * cells + at;
-                match v.data() {
-                    VolumeData::F16(d) => half::slice::HalfFloatSliceExt::convert_to_f32_slice(&d[src..src + w], tmp),
-                    VolumeData::F32(d) => tmp.copy_from_slice(&d[src..src + w]),
-                }
-                if let Some(f) = filter {
-                    for (x, f) in tmp.iter_mut().zip(&f[at..at + w]) {
-                        *x *= f;
-                    }
-                }
+                v.row_f32(c, l * cells + y * w, filter, tmp);
                 split_columns(tmp, row, wp);
             }
             let slots = [slot(2 * oy), slot(2 * oy + 1), slot(2 * oy + 2)];
@@ -276,6 +266,7 @@ fn block<const N: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::volume::VolumeData;
     use half::f16;
 
     /// The convolution written out term by term from its definition, in f64.

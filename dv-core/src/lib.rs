@@ -45,7 +45,7 @@
 //! ```
 //!
 //! Modules follow the paper's concepts: [`schedule`], [`twohot`], [`filter`], [`ddim`],
-//! [`renewal`], [`integrate`], [`regress`], [`down`], [`head`], [`pointwise`], [`volume`], [`noise`], [`metrics`], and the loop
+//! [`renewal`], [`integrate`], [`regress`], [`down`], [`head`], [`pointwise`], [`upsample`], [`volume`], [`noise`], [`metrics`], and the loop
 //! in [`sampler`], configured by [`config`].
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
 
@@ -66,6 +66,7 @@ pub mod sampler;
 pub mod schedule;
 mod simd;
 pub mod twohot;
+pub mod upsample;
 pub mod volume;
 pub mod workspace;
 
@@ -81,5 +82,6 @@ pub use pointwise::Pointwise;
 pub use renewal::Renewal;
 pub use sampler::{Aggregator, Sampler, StepReport};
 pub use schedule::{Schedule, MAX_STEPS, T};
+pub use upsample::UpsampleHead;
 pub use volume::{Features, Recipe, VolumeData, VolumeView};
 pub use workspace::Workspace;

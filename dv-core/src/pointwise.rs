@@ -24,7 +24,7 @@
 //! ```
 
 use crate::error::{check_len, Error};
-use crate::volume::{VolumeData, VolumeView};
+use crate::volume::VolumeView;
 use core::ops::Range;
 
 /// The weights (`[O][C]`, output-channel major) and biases (`[O]`) of a 1×1×1 convolution.
@@ -116,8 +116,7 @@ crate::simd::avx2_dispatch!(
     fn mix_any(job: Job<'_, '_>) => mix
 );
 
-/// Row by row: every channel's row widened to f32 (times the filter's row) into the scratch,
-/// then each output row the bias plus the weighted rows in channel order.
+/// Row by row ([`mix_row`]).
 #[inline(always)]
 fn mix(job: Job<'_, '_>) {
     let Job {
@@ -127,29 +126,35 @@ fn mix(job: Job<'_, '_>) {
         out,
         scratch,
     } = job;
-    let (channels, levels, h, w) = (v.channels(), v.levels(), v.h(), v.w());
-    let volume = levels * h * w;
-    for row in 0..levels * h {
-        let at = row * w;
-        for (c, dst) in scratch.chunks_exact_mut(w).enumerate() {
-            let src = c * volume + at;
-            match v.data() {
-                VolumeData::F16(d) => half::slice::HalfFloatSliceExt::convert_to_f32_slice(&d[src..src + w], dst),
-                VolumeData::F32(d) => dst.copy_from_slice(&d[src..src + w]),
-            }
-            if let Some(f) = filter {
-                for (x, f) in dst.iter_mut().zip(&f[at..at + w]) {
-                    *x *= f;
-                }
-            }
-        }
-        for (o, (k, &b)) in mix.weights.chunks_exact(channels).zip(mix.bias).enumerate() {
-            let acc = &mut out[o * volume + at..o * volume + at + w];
-            acc.fill(b);
-            for (&k, src) in k.iter().zip(scratch.chunks_exact(w)) {
-                for (a, s) in acc.iter_mut().zip(src) {
-                    *a += k * s;
-                }
+    let volume = v.levels() * v.cells();
+    for at in (0..volume).step_by(v.w()) {
+        mix_row(&mix, v, filter, at, scratch, out, (volume, at));
+    }
+}
+
+/// One row, the cells from `at` (`l·h·w + y·w`): every channel's row widened to f32 (times
+/// the filter's row) into `scratch` (`C·w`), then output row `o`, at `out[o·stride + base..]`,
+/// the bias plus the weighted rows in channel order.
+#[inline(always)]
+pub(crate) fn mix_row(
+    mix: &Pointwise<'_>,
+    v: &VolumeView<'_>,
+    filter: Option<&[f32]>,
+    at: usize,
+    scratch: &mut [f32],
+    out: &mut [f32],
+    (stride, base): (usize, usize),
+) {
+    let w = v.w();
+    for (c, dst) in scratch.chunks_exact_mut(w).enumerate() {
+        v.row_f32(c, at, filter, dst);
+    }
+    for (o, (k, &b)) in mix.weights.chunks_exact(v.channels()).zip(mix.bias).enumerate() {
+        let acc = &mut out[o * stride + base..][..w];
+        acc.fill(b);
+        for (&k, src) in k.iter().zip(scratch.chunks_exact(w)) {
+            for (a, s) in acc.iter_mut().zip(src) {
+                *a += k * s;
             }
         }
     }
@@ -158,6 +163,7 @@ fn mix(job: Job<'_, '_>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::volume::VolumeData;
     use half::f16;
 
     #[test]

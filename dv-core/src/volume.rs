@@ -243,6 +243,23 @@ impl<'a> VolumeView<'a> {
         self.data
     }
 
+    /// Channel `c`'s `dst.len()` values from cell `at` (`l·h·w + y·w + x`) widened to f32,
+    /// times `filter`'s values at the same cells when given (the product `V ⊙ W`, Eq. 7, in
+    /// f32 as a graph computes it). For the kernels: bounds are the slices' own.
+    #[inline(always)]
+    pub(crate) fn row_f32(&self, c: usize, at: usize, filter: Option<&[f32]>, dst: &mut [f32]) {
+        let (w, src) = (dst.len(), c * self.levels * self.cells() + at);
+        match self.data {
+            VolumeData::F16(d) => half::slice::HalfFloatSliceExt::convert_to_f32_slice(&d[src..src + w], dst),
+            VolumeData::F32(d) => dst.copy_from_slice(&d[src..src + w]),
+        }
+        if let Some(f) = filter {
+            for (x, f) in dst.iter_mut().zip(&f[at..at + w]) {
+                *x *= f;
+            }
+        }
+    }
+
     /// Widens channel `c` (`L·h·w` values) into `out`.
     pub fn read_channel(&self, c: usize, out: &mut [f32]) -> Result<(), Error> {
         let n = self.levels * self.cells();

@@ -212,8 +212,8 @@ impl PeeledInput {
     /// the volume (input 0) or its product with the filter (input 1) by a new last model input
     /// (a 1×1×1 one, stride 1, or a 3×3×3 one, stride 2, zero padding 1; dilation and groups
     /// 1, constant weights and bias, batch 1; in decluttered NNEF graphs a 1×1×1 one is a
-    /// reshape, matrix product and bias add). Then drops the inputs no output needs any more.
-    /// Returns what feeds each input of the model, in order.
+    /// reshape, matrix product and bias add). Returns what feeds each input of the model, in
+    /// order.
     fn peel(model: &mut TypedModel) -> TractResult<Vec<Feed>> {
         let mut feeds = Feed::inputs(model);
         let (Some(&volume), filter) = (model.inputs.first(), model.inputs.get(1).copied()) else {
@@ -247,13 +247,6 @@ impl PeeledInput {
             }
             feeds.push(Feed::Layer(peeled));
         }
-        // A plan must be fed every input it has: drop those no output depends on now.
-        let order = model.eval_order()?;
-        let keep: Vec<bool> = model.inputs.iter().map(|i| order.contains(&i.node)).collect();
-        let mut keep_it = keep.iter();
-        model.inputs.retain(|_| *keep_it.next().unwrap_or(&true));
-        let mut keep_it = keep.iter();
-        feeds.retain(|_| *keep_it.next().unwrap_or(&true));
         Ok(feeds)
     }
 
@@ -290,7 +283,7 @@ impl PeeledInput {
     /// `[1,C,L·h·w]`, a product `amk,akn->amn` with constant weights `[1,O,C]`, (a no-op cast,)
     /// an add of a constant bias `[1,O,1]`; the bias add's output is replaced.
     fn einsum(model: &TypedModel, node: &TypedNode, filtered: bool) -> Option<(PeeledInput, OutletId)> {
-        use tract_nnef::tract_core::ops::{binary::TypedBinOp, change_axes::AxisOp, einsum::EinSum};
+        use tract_nnef::tract_core::ops::{change_axes::AxisOp, einsum::EinSum};
         let data = f32_shape(model, node.inputs[0])?;
         let merged = f32_shape(model, OutletId::new(node.id, 0))?;
         let c = *data.get(1)?;
@@ -314,7 +307,7 @@ impl PeeledInput {
         if same_values(model, OutletId::new(product.id, 0)).contains(&OutletId::new(add.id, 0)) {
             add = only(OutletId::new(add.id, 0))?;
         }
-        let is_add = add.op_as::<TypedBinOp>().is_some_and(|b| b.0.name() == "Add");
+        let is_add = binary(add, "Add");
         let bias_at = add
             .inputs
             .iter()
@@ -343,6 +336,191 @@ impl PeeledInput {
     }
 }
 
+/// Drops the model inputs no output depends on any more (a plan must be fed every input it
+/// has), with their feeds.
+fn drop_unused_inputs(model: &mut TypedModel, feeds: &mut Vec<Feed>) -> TractResult<()> {
+    let order = model.eval_order()?;
+    let keep: Vec<bool> = model.inputs.iter().map(|i| order.contains(&i.node)).collect();
+    let mut keep_it = keep.iter();
+    model.inputs.retain(|_| *keep_it.next().unwrap_or(&true));
+    let mut keep_it = keep.iter();
+    feeds.retain(|_| *keep_it.next().unwrap_or(&true));
+    Ok(())
+}
+
+/// An aggregator's top taken out of the plan to run in `dv_core::upsample`: the graph (its
+/// head already peeled) ended in `relu(up(P) + relu(skip))`, `up` the three transposes that
+/// interleave a phase convolution's eight parities (~60 ms a pass at 640×480 and two 29.5 MB
+/// copies) and `skip` a peeled 1×1×1 convolution of the volume. The plan now ends at `P`.
+#[derive(Debug, Clone)]
+pub(crate) struct PeeledTail {
+    /// The skip convolution, computed row by row inside the top.
+    pub(crate) skip: PeeledInput,
+    /// The plan's output (the phases), `[1, 8·C, L/2, h/2, w/2]`.
+    pub(crate) phases: Vec<usize>,
+}
+
+impl PeeledTail {
+    /// Makes the phases the model's output when its only output (the peeled head's input) is
+    /// `relu(U + relu(S))` (either order; ReLU as a max with zero, through no-op casts), `S`
+    /// the input of a peeled pointwise layer and `U` reshapes and axis moves of `P`
+    /// `[1, 8·C, l, h, w]` that put channel `8c + 4·pd + 2·ph + pw` at voxels
+    /// `(2z + pd, 2y + ph, 2x + pw)` of channel `c`. The skip's feed is then unused (dropped
+    /// with [`drop_unused_inputs`]).
+    fn peel(model: &mut TypedModel, feeds: &[Feed]) -> Option<PeeledTail> {
+        let [x] = model.outputs[..] else { return None };
+        let sum = relu_of(model, x)?;
+        let add = model.node(sum.node);
+        if !binary(add, "Add") {
+            return None;
+        }
+        let (a, b) = (add.inputs[0], add.inputs[1]);
+        let (up, skip) = [(a, b), (b, a)].into_iter().find_map(|(up, r)| {
+            // A decluttered NNEF graph's skip is `[1, C, L·h·w]`, reshaped back after its ReLU.
+            let r = match axis_chain(model, r) {
+                Some((flat, ops)) if ops.len() == 1 && f32_shape(model, flat)?.len() == 3 => flat,
+                _ => r,
+            };
+            let s = before_casts(model, relu_of(model, r)?);
+            let i = model.inputs.iter().position(|&input| input == s)?;
+            match feeds.get(i)? {
+                Feed::Layer(p) if p.layer == FirstLayer::Pointwise => Some((up, p.clone())),
+                _ => None,
+            }
+        })?;
+        let full = f32_shape(model, up)?;
+        let (phases, ops) = axis_chain(model, up)?;
+        let dims = f32_shape(model, phases)?;
+        let c = *full.get(1)?;
+        let halves: Vec<usize> = full.iter().skip(2).map(|&d| d / 2).collect();
+        let even = full.len() == 5 && full[2..].iter().all(|d| d % 2 == 0);
+        let skip_fits =
+            skip.shape[..2] == [1, c] && skip.shape.iter().product::<usize>() == full.iter().product::<usize>();
+        if !even || full[..2] != [1, c] || dims[..] != [&[1, 8 * c][..], &halves].concat()[..] || !skip_fits {
+            return None;
+        }
+        // Where U's voxels come from: every phase at the corners and a step inside.
+        let picks = |n: usize| [0, 1, 2, 3, n - 2, n - 1].map(|v| v.min(n - 1));
+        let ok = (0..c).all(|k| {
+            picks(full[2]).iter().all(|&z| {
+                picks(full[3]).iter().all(|&y| {
+                    picks(full[4]).iter().all(|&q| {
+                        let want = [0, 8 * k + 4 * (z % 2) + 2 * (y % 2) + q % 2, z / 2, y / 2, q / 2];
+                        source_index(&ops, &[0, k, z, y, q]).is_some_and(|got| got[..] == want)
+                    })
+                })
+            })
+        });
+        if !ok {
+            return None;
+        }
+        model.outputs = vec![phases];
+        Some(PeeledTail { skip, phases: dims })
+    }
+}
+
+/// Whether `node` is the element-wise binary op `name` (`Add`, `Mul`, `Max`) of two inputs.
+fn binary(node: &TypedNode, name: &str) -> bool {
+    use tract_nnef::tract_core::ops::binary::TypedBinOp;
+    node.inputs.len() == 2 && node.op_as::<TypedBinOp>().is_some_and(|b| b.0.name() == name)
+}
+
+/// `outlet` past the no-op casts before it.
+fn before_casts(model: &TypedModel, mut outlet: OutletId) -> OutletId {
+    use tract_nnef::tract_core::ops::cast::Cast;
+    loop {
+        let n = model.node(outlet.node);
+        match (n.op_as::<Cast>(), &n.inputs[..]) {
+            (Some(c), [input]) if model.outlet_fact(*input).is_ok_and(|f| f.datum_type == c.to) => outlet = *input,
+            _ => return outlet,
+        }
+    }
+}
+
+/// `x`'s argument when `x` is a ReLU (`max(x, 0)` with a constant zero), through no-op casts.
+fn relu_of(model: &TypedModel, x: OutletId) -> Option<OutletId> {
+    let n = model.node(before_casts(model, x).node);
+    if !binary(n, "Max") {
+        return None;
+    }
+    let zero = |o: OutletId| const_f32(model, o).is_some_and(|k| k.iter().all(|&v| v == 0.0));
+    match (zero(n.inputs[0]), zero(n.inputs[1])) {
+        (false, true) => Some(before_casts(model, n.inputs[0])),
+        (true, false) => Some(before_casts(model, n.inputs[1])),
+        _ => None,
+    }
+}
+
+/// One axis op of a chain with its input and output shapes.
+type AxisStep = (tract_nnef::tract_core::ops::change_axes::AxisOp, Vec<usize>, Vec<usize>);
+
+/// The start of the chain of axis ops (and no-op casts) that ends at `outlet`, and the ops,
+/// last first. `None` without any op or with a symbolic shape.
+fn axis_chain(model: &TypedModel, outlet: OutletId) -> Option<(OutletId, Vec<AxisStep>)> {
+    use tract_nnef::tract_core::ops::change_axes::AxisOp;
+    let (mut at, mut ops) = (before_casts(model, outlet), vec![]);
+    loop {
+        let n = model.node(at.node);
+        let (Some(op), [input]) = (n.op_as::<AxisOp>(), &n.inputs[..]) else {
+            break;
+        };
+        ops.push((op.clone(), f32_shape(model, *input)?, f32_shape(model, at)?));
+        at = before_casts(model, *input);
+    }
+    (!ops.is_empty()).then_some((at, ops))
+}
+
+/// The input index an axis-op chain (last op first) reads for output index `out`.
+fn source_index(ops: &[AxisStep], out: &[usize]) -> Option<Vec<usize>> {
+    use tract_nnef::tract_core::internal::DimLike as _;
+    use tract_nnef::tract_core::ops::change_axes::AxisOp;
+    let mut idx = out.to_vec();
+    for (op, input, output) in ops {
+        if idx.len() != output.len() || idx.iter().zip(output).any(|(&i, &n)| i >= n) {
+            return None;
+        }
+        idx = match op {
+            AxisOp::Add(ix) => {
+                let mut i = idx.clone();
+                (*ix < i.len()).then(|| i.remove(*ix))?;
+                i
+            }
+            AxisOp::Rm(ix) => {
+                let mut i = idx.clone();
+                (*ix <= i.len()).then(|| i.insert(*ix, 0))?;
+                i
+            }
+            AxisOp::Move(from, to) => {
+                let mut axes: Vec<usize> = (0..input.len()).collect();
+                (*from < axes.len() && *to < axes.len()).then_some(())?;
+                let a = axes.remove(*from);
+                axes.insert(*to, a);
+                let mut i = vec![0; input.len()];
+                for (k, &axis) in axes.iter().enumerate() {
+                    i[axis] = idx[k];
+                }
+                i
+            }
+            AxisOp::Reshape(at, from, to) => {
+                let from: Vec<usize> = from.iter().map(|d| d.to_usize().ok()).collect::<Option<_>>()?;
+                let to: Vec<usize> = to.iter().map(|d| d.to_usize().ok()).collect::<Option<_>>()?;
+                let part = idx.get(*at..*at + to.len())?;
+                let linear = part.iter().zip(&to).fold(0, |acc, (&i, &d)| acc * d + i);
+                let mut digits = vec![0; from.len()];
+                let mut rest = linear;
+                for (d, &n) in digits.iter_mut().zip(&from).rev() {
+                    (*d, rest) = (rest % n.max(1), rest / n.max(1));
+                }
+                [&idx[..*at], &digits[..], &idx[*at + to.len()..]].concat()
+            }
+        };
+        if idx.len() != input.len() || idx.iter().zip(input).any(|(&i, &n)| i >= n) {
+            return None;
+        }
+    }
+    Some(idx)
+}
+
 /// The concrete shape at `outlet` when it holds f32 values.
 fn f32_shape(model: &TypedModel, outlet: OutletId) -> Option<Vec<usize>> {
     let fact = model.outlet_fact(outlet).ok()?;
@@ -369,14 +547,13 @@ fn same_values(model: &TypedModel, outlet: OutletId) -> Vec<OutletId> {
 
 /// The outputs of the products `V ⊙ W` of the volume and the filter (through no-op casts).
 fn filtered(model: &TypedModel, volume: OutletId, filter: OutletId) -> Vec<OutletId> {
-    use tract_nnef::tract_core::ops::binary::TypedBinOp;
     let (vs, fs) = (same_values(model, volume), same_values(model, filter));
     let mut out = vec![];
     for &v in &vs {
         for inlet in model.outlet_successors(v) {
             let n = model.node(inlet.node);
             let pair = matches!(n.inputs[..], [a, b] if (a == v && fs.contains(&b)) || (b == v && fs.contains(&a)));
-            if pair && n.op_as::<TypedBinOp>().is_some_and(|b| b.0.name() == "Mul") {
+            if pair && binary(n, "Mul") {
                 out.extend(same_values(model, OutletId::new(n.id, 0)));
             }
         }
@@ -446,6 +623,8 @@ pub(crate) struct Planned {
     /// What feeds each plan input, in order (the graph's inputs, less those whose every use
     /// was peeled, then the peeled layers' outputs).
     pub(crate) feeds: Vec<Feed>,
+    /// The top between the plan's output and the head, when peeled (then `head` is too).
+    pub(crate) tail: Option<PeeledTail>,
 }
 
 /// A parsed graph with its interface checked against `model.toml`.
@@ -621,11 +800,17 @@ impl Graph {
             h.head()
                 .map_err(|e| graph_err(&self.file, format!("its last convolution: {e}")))?;
         }
-        let feeds = if peel {
+        let mut feeds = if peel {
             PeeledInput::peel(&mut typed).map_err(err)?
         } else {
             Feed::inputs(&typed)
         };
+        let tail = if head.is_some() {
+            PeeledTail::peel(&mut typed, &feeds)
+        } else {
+            None
+        };
+        drop_unused_inputs(&mut typed, &mut feeds).map_err(err)?;
         for feed in &feeds {
             if let Feed::Layer(p) = feed {
                 p.check()
@@ -633,7 +818,12 @@ impl Graph {
             }
         }
         let plan = typed.into_optimized().and_then(runnable).map_err(err)?;
-        Ok(Planned { plan, head, feeds })
+        Ok(Planned {
+            plan,
+            head,
+            feeds,
+            tail,
+        })
     }
 
     /// The ONNX graph typed for a padded `rows × cols` frame.
@@ -845,9 +1035,8 @@ mod tests {
     use super::*;
     use crate::pipeline::input_shapes;
 
-    /// What feeds the shipped aggregators' plans at a padded 320×128 (a size the NNEF bundle
-    /// holds): with the layers peeled, the volume convolutions' outputs only.
-    fn feeds(dir: &str, peel: bool) -> Vec<Vec<Feed>> {
+    /// The shipped aggregators planned at a padded 320×128 (a size the NNEF bundle holds).
+    fn planned(dir: &str, peel: bool) -> Vec<Planned> {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../models")
             .join(dir);
@@ -865,29 +1054,58 @@ mod tests {
                 .plan(shapes, (128, 320), m.pad_multiple, Precision::F32, peel)
                 .expect("plan");
             assert_eq!(p.plan.model().inputs.len(), p.feeds.len(), "{}", spec.file);
-            assert_eq!(p.head.is_some(), peel, "{}", spec.file);
-            p.feeds
+            p
         })
         .collect()
     }
 
     #[test]
-    fn peeled_plans_take_no_volume_onnx_and_nnef() {
+    fn peeled_plans_take_no_volume_and_end_at_the_phases_onnx_and_nnef() {
         for dir in ["bundle", "bundle-nnef"] {
-            for (graph, filtered) in feeds(dir, true).into_iter().zip([false, true]) {
-                let mut layers: Vec<_> = graph
-                    .iter()
-                    .map(|f| match f {
-                        Feed::Layer(p) => (p.layer == FirstLayer::Down, p.filtered, p.bias.len()),
-                        Feed::Input(i) => panic!("{dir}: input {i} still fed"),
-                    })
-                    .collect();
-                layers.sort();
-                assert_eq!(layers, [(false, filtered, 8), (true, filtered, 16)], "{dir}");
+            for (p, filtered) in planned(dir, true).into_iter().zip([false, true]) {
+                // Only the strided conv's output feeds the plan; the skip conv runs in the top.
+                let [Feed::Layer(down)] = &p.feeds[..] else {
+                    panic!("{dir}: {} feeds", p.feeds.len())
+                };
+                assert_eq!(
+                    (down.layer, down.filtered, down.bias.len()),
+                    (FirstLayer::Down, filtered, 16)
+                );
+                assert_eq!(down.shape, [1, 16, 24, 16, 40], "{dir}");
+                let tail = p.tail.as_ref().expect("top peeled");
+                assert_eq!((tail.skip.layer, tail.skip.filtered), (FirstLayer::Pointwise, filtered));
+                assert_eq!(tail.phases, [1, 64, 24, 16, 40], "{dir}");
+                assert_eq!(
+                    p.plan.model().output_fact(0).unwrap().shape.as_concrete(),
+                    Some(&tail.phases[..])
+                );
+                assert!(p.head.is_some());
             }
-            let kept = feeds(dir, false);
-            assert!(matches!(kept[0][..], [Feed::Input(0)]), "{dir}");
-            assert!(matches!(kept[1][..], [Feed::Input(0), Feed::Input(1)]), "{dir}");
+            let kept = planned(dir, false);
+            assert!(matches!(kept[0].feeds[..], [Feed::Input(0)]), "{dir}");
+            assert!(matches!(kept[1].feeds[..], [Feed::Input(0), Feed::Input(1)]), "{dir}");
+            assert!(kept.iter().all(|p| p.head.is_none() && p.tail.is_none()));
         }
+    }
+
+    #[test]
+    fn axis_chains_map_indices_like_the_tensors() {
+        use tract_nnef::tract_core::ops::change_axes::AxisOp;
+        // [2,3] → Move(0,1) → [3,2]: out[i][j] = in[j][i].
+        let ops: Vec<AxisStep> = vec![(AxisOp::Move(0, 1), vec![2, 3], vec![3, 2])];
+        assert_eq!(source_index(&ops, &[2, 1]), Some(vec![1, 2]));
+        // [6] reshaped to [2,3] (last op first): out[1][2] = in[5].
+        let ops: Vec<AxisStep> = vec![(
+            AxisOp::Reshape(0, tvec![6.to_dim()], tvec![2.to_dim(), 3.to_dim()]),
+            vec![6],
+            vec![2, 3],
+        )];
+        assert_eq!(source_index(&ops, &[1, 2]), Some(vec![5]));
+        assert_eq!(source_index(&ops, &[2, 0]), None, "out of range");
+        let ops: Vec<AxisStep> = vec![
+            (AxisOp::Add(1), vec![4], vec![4, 1]),
+            (AxisOp::Rm(0), vec![1, 4], vec![4]),
+        ];
+        assert_eq!(source_index(&ops, &[3, 0]), Some(vec![0, 3]));
     }
 }

@@ -4,7 +4,7 @@
 
 use crate::bundle::{Bundle, LEVELS};
 use crate::error::{Error, Result};
-use crate::graph::{self, int8_file, Feed, FirstLayer, Graph, PeeledHead, PeeledInput, Plan, Planned, Precision};
+use crate::graph::{self, int8_file, Feed, FirstLayer, Graph, PeeledInput, Plan, Planned, Precision};
 use dv_core::config::Config;
 use dv_core::volume::{build, Features, VolumeData, VolumeView};
 use dv_core::{Aggregator, Grid, NoiseSource, Pcg32, Pixels, Sampler, TimeBias, Workspace};
@@ -232,10 +232,18 @@ impl Graphs<'_> {
     }
 
     /// The cost from a graph's output: the output itself, or the features its peeled head
-    /// turns into the cost (in bands of levels, one per thread; bit-identical to one band).
-    fn cost(&mut self, file: &str, head: Option<&PeeledHead>, out: TVec<TValue>, cost: &mut [f32]) -> Result<()> {
+    /// turns into the cost, or the phases its peeled top (interleave, skip, head) does — in
+    /// bands of levels, one per thread (bit-identical to one band).
+    fn cost(
+        &mut self,
+        file: &str,
+        planned: &Planned,
+        out: TVec<TValue>,
+        vw: (&VolumeView<'_>, Option<&[f32]>),
+        cost: &mut [f32],
+    ) -> Result<()> {
         let [.., rows, cols] = self.shape;
-        let Some(head) = head else {
+        let Some(head) = &planned.head else {
             let mut v = Vec::with_capacity(cost.len());
             graph::output_into(file, &out[0], &[1, 1, LEVELS, rows, cols], &mut v)?;
             cost.copy_from_slice(&v);
@@ -243,29 +251,51 @@ impl Graphs<'_> {
         };
         let t0 = Instant::now();
         let head = head.head()?;
-        let want = [1, head.channels(), LEVELS, rows, cols];
-        let x = graph::output_f32(file, &out[0], &want)?;
         let plane = rows * cols;
-        let bands = self.threads.clamp(1, LEVELS);
-        let per = LEVELS.div_ceil(bands);
         let dims = (LEVELS, rows, cols);
-        let r = if bands == 1 || cost.len() != LEVELS * plane {
-            head.run(x, dims, 0..LEVELS, cost)
-        } else {
-            std::thread::scope(|s| {
-                let jobs: Vec<_> = cost
-                    .chunks_mut(per * plane)
-                    .enumerate()
-                    .map(|(i, c)| {
-                        let planes = i * per..i * per + c.len() / plane;
-                        s.spawn(move || head.run(x, dims, planes, c))
-                    })
-                    .collect();
-                join_bands(jobs)
-            })
+        let r = match &planned.tail {
+            None => {
+                let x = graph::output_f32(file, &out[0], &[1, head.channels(), LEVELS, rows, cols])?;
+                self.bands(cost, plane, |planes, c| head.run(x, dims, planes, c))
+            }
+            Some(tail) => {
+                let phases = graph::output_f32(file, &out[0], &tail.phases)?;
+                let top = dv_core::UpsampleHead::new(tail.skip.pointwise()?, head)?;
+                let (v, w) = vw;
+                let filter = if tail.skip.filtered { w } else { None };
+                let len = dv_core::UpsampleHead::scratch_len(v, top.channels());
+                self.bands(cost, plane, |planes, c| {
+                    top.run(phases, v, filter, planes, c, &mut vec![0.0f32; len])
+                })
+            }
         };
         self.head_time += t0.elapsed();
         Ok(r?)
+    }
+
+    /// `f` over `cost` split into bands of whole planes (`plane` values each), one per thread.
+    fn bands<F>(&self, cost: &mut [f32], plane: usize, f: F) -> std::result::Result<(), dv_core::Error>
+    where
+        F: Fn(std::ops::Range<usize>, &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
+    {
+        let levels = cost.len() / plane.max(1);
+        let bands = self.threads.clamp(1, levels.max(1));
+        if bands == 1 || cost.len() != levels * plane {
+            return f(0..levels, cost);
+        }
+        let per = levels.div_ceil(bands);
+        std::thread::scope(|s| {
+            let f = &f;
+            let jobs: Vec<_> = cost
+                .chunks_mut(per * plane)
+                .enumerate()
+                .map(|(i, c)| {
+                    let planes = i * per..i * per + c.len() / plane;
+                    s.spawn(move || f(planes, c))
+                })
+                .collect();
+            join_bands(jobs)
+        })
     }
 }
 
@@ -275,10 +305,10 @@ impl Aggregator for Graphs<'_> {
     fn base(&mut self, v: &VolumeView<'_>, cost: &mut [f32]) -> Result<()> {
         let t0 = Instant::now();
         let plans = self.plans;
-        let Planned { plan, head, feeds } = &plans.base;
-        let inputs = self.inputs(plan, feeds, v, None)?;
-        let out = graph::run(plan, self.base_file, self.executor, inputs)?;
-        self.cost(self.base_file, head.as_ref(), out, cost)?;
+        let planned = &plans.base;
+        let inputs = self.inputs(&planned.plan, &planned.feeds, v, None)?;
+        let out = graph::run(&planned.plan, self.base_file, self.executor, inputs)?;
+        self.cost(self.base_file, planned, out, (v, None), cost)?;
         self.base_time = t0.elapsed();
         Ok(())
     }
@@ -286,10 +316,10 @@ impl Aggregator for Graphs<'_> {
     fn filtered(&mut self, v: &VolumeView<'_>, w: &[f32], cost: &mut [f32]) -> Result<()> {
         let t0 = Instant::now();
         let plans = self.plans;
-        let Planned { plan, head, feeds } = &plans.aggregator;
-        let inputs = self.inputs(plan, feeds, v, Some(w))?;
-        let out = graph::run(plan, self.agg_file, self.executor, inputs)?;
-        self.cost(self.agg_file, head.as_ref(), out, cost)?;
+        let planned = &plans.aggregator;
+        let inputs = self.inputs(&planned.plan, &planned.feeds, v, Some(w))?;
+        let out = graph::run(&planned.plan, self.agg_file, self.executor, inputs)?;
+        self.cost(self.agg_file, planned, out, (v, Some(w)), cost)?;
         self.passes.push(t0.elapsed());
         Ok(())
     }

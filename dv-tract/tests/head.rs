@@ -44,18 +44,18 @@ fn f32_and_f16_plans_run_the_head_in_dv_core_f32_ones_the_volume_convs_too() {
         let kept = frame(precision, true);
         assert!(peeled.timings.head > Duration::ZERO, "{precision}: head not peeled");
         assert_eq!(kept.timings.head, Duration::ZERO, "{precision}: head peeled when kept");
-        // The f16 plan's convolutions of the volume are f16 ones: tract keeps them.
-        for (what, time, kept) in [
-            ("skip conv", peeled.timings.pointwise, kept.timings.pointwise),
-            ("strided conv", peeled.timings.down, kept.timings.down),
-        ] {
-            assert_eq!(
-                time > Duration::ZERO,
-                precision == Precision::F32,
-                "{precision}: {what}"
-            );
-            assert_eq!(kept, Duration::ZERO, "{precision}: {what} peeled when kept");
-        }
+        // The f16 plan's strided conv of the volume is an f16 one: tract keeps it. (The skip
+        // conv runs inside the head's fused top in f32 plans: `head` time.)
+        assert_eq!(
+            peeled.timings.down > Duration::ZERO,
+            precision == Precision::F32,
+            "{precision}: strided conv"
+        );
+        assert_eq!(
+            (kept.timings.down, kept.timings.pointwise),
+            (Duration::ZERO, Duration::ZERO),
+            "{precision}: peeled when kept"
+        );
         let d = mean_abs_diff(&peeled.disparity, &kept.disparity);
         assert!(d < tolerance, "{precision}: mean |Δ| {d} px");
         assert!(peeled.disparity.iter().all(|v| v.is_finite()));

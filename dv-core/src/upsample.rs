@@ -1,0 +1,325 @@
+//! The aggregator's top, fused: the last ×2 upsampling's eight parity phases interleaved to
+//! full resolution, plus the skip connection (a 1×1×1 convolution of the volume or of
+//! `V ⊙ W`, Eq. 7, then ReLU), ReLU, and the head — `head(relu(up(P) + relu(skip(V))))` —
+//! without building its input: a ring of three full-resolution levels is all it keeps.
+//!
+//! Why it lives here rather than in the graph: tract interleaves the phases with three
+//! transposes of the full-resolution feature volume (~60 ms a pass at 640×480, each a 29.5 MB
+//! copy), adds the skip input (another 29.5 MB tensor, alive the whole run) and applies ReLU
+//! over it; here each level is made once, row by row, straight from the phases and the
+//! stored (f16) volume. `dv-tract` peels this tail off a graph at plan time when it finds it
+//! (the graph then ends at the phases) and runs it here.
+//!
+//! The phases `P` are `[8·C][L/2][h/2][w/2]`, channel `8c + 4·pd + 2·ph + pw` holding the
+//! full-resolution voxels `(2l + pd, 2y + ph, 2x + pw)` of feature channel `c`.
+//!
+//! ```
+//! use dv_core::upsample::UpsampleHead;
+//! use dv_core::{Head, Pointwise, VolumeData, VolumeView};
+//! // One volume channel, one feature channel; the skip is zero, the head copies its input.
+//! let skip = Pointwise::new(&[0.0], &[0.0])?;
+//! let mut taps = [0.0f32; 27];
+//! taps[13] = 1.0;
+//! let top = UpsampleHead::new(skip, Head::new(&taps, 0.0)?)?;
+//! let volume = [0.0f32; 2 * 2 * 2];
+//! let v = VolumeView::new(VolumeData::F32(&volume), 1, 2, 2, 2)?;
+//! let phases: Vec<f32> = (0..8).map(|p| p as f32 - 3.0).collect(); // one voxel per phase
+//! let mut cost = [0.0f32; 8];
+//! let mut scratch = vec![0.0f32; UpsampleHead::scratch_len(&v, 1)];
+//! top.run(&phases, &v, None, 0..2, &mut cost, &mut scratch)?;
+//! assert_eq!(cost, [0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 4.0]); // ReLU of P, interleaved
+//! # Ok::<(), dv_core::Error>(())
+//! ```
+
+use crate::error::{check_len, Error};
+use crate::head::Head;
+use crate::pointwise::{mix_row, Pointwise};
+use crate::volume::VolumeView;
+use core::ops::Range;
+
+/// The skip connection and head of an aggregator's top.
+#[derive(Debug, Clone, Copy)]
+pub struct UpsampleHead<'a> {
+    skip: Pointwise<'a>,
+    head: Head<'a>,
+}
+
+/// Levels the ring holds: the three the head's depth taps read.
+const RING: usize = 3;
+
+impl<'a> UpsampleHead<'a> {
+    /// The top with `skip` (volume channels → `C`) and `head` (`C` channels → cost).
+    pub fn new(skip: Pointwise<'a>, head: Head<'a>) -> Result<Self, Error> {
+        if skip.outputs() != head.channels() {
+            return Err(Error::Dimensions("skip outputs differ from the head's channels"));
+        }
+        Ok(UpsampleHead { skip, head })
+    }
+
+    /// Feature channels `C` (the phases hold `8·C`).
+    pub fn channels(&self) -> usize {
+        self.head.channels()
+    }
+
+    /// f32s of scratch [`UpsampleHead::run`] needs for `v` and `channels` feature channels:
+    /// the ring of three feature levels, one skip row per channel, one volume row per channel.
+    pub fn scratch_len(v: &VolumeView<'_>, channels: usize) -> usize {
+        channels * (RING * v.cells() + v.w()) + v.channels() * v.w()
+    }
+
+    /// The cost levels `planes` (`out`: `planes.len()·h·w`) of the head of
+    /// `relu(up(phases) + relu(skip(V (⊙ W))))`, with `filter` (`L·h·w`) the `W` the skip
+    /// reads (as [`Pointwise::run`]). The volume's `L`, `h` and `w` must be even. Each value
+    /// is computed in the same order whatever the split into plane bands (one per thread) or
+    /// the instruction set: every split gives bit-identical values.
+    pub fn run(
+        &self,
+        phases: &[f32],
+        v: &VolumeView<'_>,
+        filter: Option<&[f32]>,
+        planes: Range<usize>,
+        out: &mut [f32],
+        scratch: &mut [f32],
+    ) -> Result<(), Error> {
+        let (levels, h, w) = (v.levels(), v.h(), v.w());
+        if levels % 2 != 0 || h % 2 != 0 || w % 2 != 0 {
+            return Err(Error::Dimensions("upsampled volume sides must be even"));
+        }
+        if v.channels() != self.skip.inputs() {
+            return Err(Error::Dimensions("skip input channels differ from the volume's"));
+        }
+        if planes.start > planes.end || planes.end > levels {
+            return Err(Error::Dimensions("upsample planes outside the volume"));
+        }
+        let c = self.channels();
+        check_len("upsample phases", phases.len(), c * levels * v.cells())?;
+        if let Some(f) = filter {
+            check_len("filter", f.len(), levels * v.cells())?;
+        }
+        check_len("upsample output", out.len(), planes.len() * v.cells())?;
+        check_len("upsample scratch", scratch.len(), Self::scratch_len(v, c))?;
+        let plane = v.cells();
+        let (ring, rest) = scratch.split_at_mut(c * RING * plane);
+        let (skip_rows, volume_rows) = rest.split_at_mut(c * w);
+        let mut level = |l: Option<usize>, slot: usize, ring: &mut [f32]| match l {
+            Some(l) => self.level(phases, v, filter, l, ring, slot, (skip_rows, volume_rows)),
+            None => (0..c).for_each(|k| ring[(k * RING + slot) * plane..][..plane].fill(0.0)),
+        };
+        let inside = |l: usize| l.checked_sub(1).filter(|&l| l < levels);
+        let first = planes.start;
+        for (i, l) in planes.enumerate() {
+            if i == 0 {
+                // Ring slots hold levels l − 1, l, l + 1 (zeros off the volume).
+                (0..RING).for_each(|s| level(inside(first + s), s, ring));
+            } else {
+                for k in 0..c {
+                    ring[k * RING * plane..][..RING * plane].copy_within(plane.., 0);
+                }
+                level(inside(l + 2), RING - 1, ring);
+            }
+            // The head over the three ring levels, output their middle one: its zero padding
+            // in depth is the ring's zero slots at the volume's ends.
+            self.head
+                .run(ring, (RING, h, w), 1..2, &mut out[i * plane..][..plane])?;
+        }
+        Ok(())
+    }
+
+    /// Feature level `l`, all channels, into ring `slot`: row by row the skip mix, then
+    /// `relu(P + relu(skip))` with each full-resolution column taken from its phase.
+    #[allow(clippy::too_many_arguments)] // one row's buffers; private
+    fn level(
+        &self,
+        phases: &[f32],
+        v: &VolumeView<'_>,
+        filter: Option<&[f32]>,
+        l: usize,
+        ring: &mut [f32],
+        slot: usize,
+        (skip_rows, volume_rows): (&mut [f32], &mut [f32]),
+    ) {
+        level_any(Level {
+            top: *self,
+            phases,
+            v,
+            filter,
+            l,
+            ring,
+            slot,
+            skip_rows,
+            volume_rows,
+        });
+    }
+}
+
+/// One feature level with its lengths checked.
+struct Level<'a, 'v> {
+    top: UpsampleHead<'a>,
+    phases: &'a [f32],
+    v: &'a VolumeView<'v>,
+    filter: Option<&'a [f32]>,
+    l: usize,
+    ring: &'a mut [f32],
+    slot: usize,
+    skip_rows: &'a mut [f32],
+    volume_rows: &'a mut [f32],
+}
+
+crate::simd::avx2_dispatch!(
+    /// [`level_rows`] for the best instruction set the CPU has.
+    fn level_any(job: Level<'_, '_>) => level_rows
+);
+
+#[inline(always)]
+fn level_rows(job: Level<'_, '_>) {
+    let Level {
+        top,
+        phases,
+        v,
+        filter,
+        l,
+        ring,
+        slot,
+        skip_rows,
+        volume_rows,
+    } = job;
+    let (h, w) = (v.h(), v.w());
+    let plane = v.cells();
+    let half = (v.levels() / 2, h / 2, w / 2);
+    let half_volume = half.0 * half.1 * half.2;
+    for y in 0..h {
+        let at = l * plane + y * w;
+        mix_row(&top.skip, v, filter, at, volume_rows, skip_rows, (w, 0));
+        for (k, skip) in skip_rows.chunks_exact(w).enumerate() {
+            let phase = 8 * k + 4 * (l % 2) + 2 * (y % 2);
+            let start = (l / 2 * half.1 + y / 2) * half.2;
+            let even = &phases[phase * half_volume + start..][..half.2];
+            let odd = &phases[(phase + 1) * half_volume + start..][..half.2];
+            let dst = &mut ring[(k * RING + slot) * plane + y * w..][..w];
+            for (((d, s), &e), &o) in dst.chunks_exact_mut(2).zip(skip.chunks_exact(2)).zip(even).zip(odd) {
+                d[0] = (e + s[0].max(0.0)).max(0.0);
+                d[1] = (o + s[1].max(0.0)).max(0.0);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::volume::VolumeData;
+    use half::f16;
+
+    fn lcg(seed: u32, n: usize) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+            })
+            .collect()
+    }
+
+    /// The unfused form: the skip over the whole volume, the interleave and ReLUs written
+    /// out, then the head on the full feature volume.
+    #[allow(clippy::too_many_arguments)]
+    fn unfused(
+        top: &UpsampleHead<'_>,
+        skip: &Pointwise<'_>,
+        head: &Head<'_>,
+        phases: &[f32],
+        v: &VolumeView<'_>,
+        filter: Option<&[f32]>,
+    ) -> Vec<f32> {
+        let (c, l, h, w) = (top.channels(), v.levels(), v.h(), v.w());
+        let n = l * h * w;
+        let mut s = vec![0.0f32; c * n];
+        let mut scratch = vec![0.0f32; Pointwise::scratch_len(v)];
+        skip.run(v, filter, 0..c, &mut s, &mut scratch).unwrap();
+        let (hl, hh, hw) = (l / 2, h / 2, w / 2);
+        let mut x = vec![0.0f32; c * n];
+        for k in 0..c {
+            for z in 0..l {
+                for y in 0..h {
+                    for q in 0..w {
+                        let p = 8 * k + 4 * (z % 2) + 2 * (y % 2) + q % 2;
+                        let u = phases[((p * hl + z / 2) * hh + y / 2) * hw + q / 2];
+                        let i = ((k * l + z) * h + y) * w + q;
+                        x[i] = (u + s[i].max(0.0)).max(0.0);
+                    }
+                }
+            }
+        }
+        let mut cost = vec![0.0f32; n];
+        head.run(&x, (l, h, w), 0..l, &mut cost).unwrap();
+        cost
+    }
+
+    #[test]
+    fn matches_the_unfused_layers_and_bands_are_bit_identical() {
+        for &(ci, c, (l, h, w)) in &[(3, 2, (6, 4, 10)), (2, 1, (2, 2, 2)), (4, 3, (8, 6, 70))] {
+            let n = l * h * w;
+            let vals = lcg(1, ci * n);
+            let halves: Vec<f16> = vals.iter().map(|&x| f16::from_f32(x)).collect();
+            let filt = lcg(2, n);
+            let (sw, sb) = (lcg(3, c * ci), lcg(4, c));
+            let (hw, phases) = (lcg(5, c * 27), lcg(6, c * n));
+            let skip = Pointwise::new(&sw, &sb).unwrap();
+            let head = Head::new(&hw, 0.125).unwrap();
+            let top = UpsampleHead::new(skip, head).unwrap();
+            for (data, f) in [
+                (VolumeData::F32(&vals), None),
+                (VolumeData::F16(&halves), Some(&filt[..])),
+            ] {
+                let v = VolumeView::new(data, ci, l, h, w).unwrap();
+                let want = unfused(&top, &skip, &head, &phases, &v, f);
+                let mut scratch = vec![0.0f32; UpsampleHead::scratch_len(&v, c)];
+                let mut got = vec![0.0f32; n];
+                top.run(&phases, &v, f, 0..l, &mut got, &mut scratch).unwrap();
+                // The same products in the same order: the ring's zero levels add exact zeros
+                // where the unfused head skips its depth padding.
+                assert_eq!(got, want, "{ci} {c} {:?}", (l, h, w));
+                let mut banded = vec![0.0f32; n];
+                let (a, b) = banded.split_at_mut(n / l * (l / 2 + 1));
+                top.run(&phases, &v, f, 0..l / 2 + 1, a, &mut scratch).unwrap();
+                top.run(&phases, &v, f, l / 2 + 1..l, b, &mut scratch).unwrap();
+                assert_eq!(got, banded);
+            }
+        }
+    }
+
+    #[test]
+    fn refuses_bad_shapes() {
+        let (sw, hw) = ([1.0f32; 2], [0.0f32; 27]);
+        let head = Head::new(&hw, 0.0).unwrap();
+        let two = Pointwise::new(&sw, &[0.0, 0.0]).unwrap(); // 1 → 2 channels
+        assert!(matches!(UpsampleHead::new(two, head), Err(Error::Dimensions(_))));
+        let skip = Pointwise::new(&sw, &[0.0]).unwrap(); // 2 → 1
+        let top = UpsampleHead::new(skip, head).unwrap();
+        let data = [0.0f32; 2 * 2 * 2 * 4];
+        let v = VolumeView::new(VolumeData::F32(&data), 2, 2, 2, 4).unwrap();
+        let phases = [0.0f32; 16];
+        let mut scratch = vec![0.0f32; UpsampleHead::scratch_len(&v, 1)];
+        let mut out = [0.0f32; 16];
+        assert!(top.run(&phases, &v, None, 0..2, &mut out, &mut scratch).is_ok());
+        let bad = [
+            top.run(&phases[1..], &v, None, 0..2, &mut out, &mut scratch),
+            top.run(&phases, &v, None, 0..2, &mut out[1..], &mut scratch),
+            top.run(&phases, &v, None, 0..2, &mut out, &mut scratch[1..]),
+            top.run(&phases, &v, Some(&[1.0; 3]), 0..2, &mut out, &mut scratch),
+        ];
+        assert!(
+            bad.iter().all(|r| matches!(r, Err(Error::BufferSize { .. }))),
+            "{bad:?}"
+        );
+        assert!(matches!(
+            top.run(&phases, &v, None, 1..3, &mut out, &mut scratch),
+            Err(Error::Dimensions(_))
+        ));
+        let odd = VolumeView::new(VolumeData::F32(&data[..12]), 2, 2, 1, 3).unwrap();
+        assert!(matches!(
+            top.run(&phases, &odd, None, 0..2, &mut out, &mut scratch),
+            Err(Error::Dimensions(_))
+        ));
+    }
+}
