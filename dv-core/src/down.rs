@@ -41,9 +41,13 @@ pub struct Down<'a> {
 }
 
 /// Output columns computed together, their sums kept in registers across all `27·C` taps.
-const CHUNK: usize = 16;
+/// With [`BLOCK`] channels that is 10 AVX2 registers (20 NEON ones). A loop of 40 is also past
+/// LLVM's full-unroll size: at 16 columns × 4 channels the release build (fat LTO) unrolled
+/// it and left it scalar, 3× slower (criterion `down_c16_o16_filtered` with
+/// `--profile release`: 188 ms, now 58 ms). 640-pixel-wide frames have 80 output columns.
+const CHUNK: usize = 40;
 /// Output channels computed together (they share every input load).
-const BLOCK: usize = 4;
+const BLOCK: usize = 2;
 /// Input rows per channel one output row reads: 3 depth taps × 3 row taps.
 const ROWS: usize = 9;
 

@@ -7,9 +7,9 @@
 //! `ORDER`: `tensors` (tract's default, fewest live tensors) or `topological` (tract's plain
 //! order); `dv-tract` plans in whichever of the two its byte estimate finds lower.
 //!
-//! The graph's inputs are bound to the bundle's volume shapes for a `WIDTH × HEIGHT` frame
-//! (`volume` [1,16,48,H/4,W/4], `filter` [1,1,48,H/4,W/4]); values are zeros (memory does not
-//! depend on them).
+//! The graph's inputs are bound to the bundle's shapes for a `WIDTH × HEIGHT` frame (padded to
+//! 16: the encoder's `left`/`right` [1,3,H,W], `volume` [1,16,48,H/4,W/4], `filter`
+//! [1,1,48,H/4,W/4]); values are zeros (memory does not depend on them).
 
 // A global allocator is the one place this needs `unsafe`: it only counts and forwards.
 #![allow(unsafe_code)]
@@ -66,13 +66,14 @@ fn main() -> TractResult<()> {
     let mut m = tract_onnx::onnx().model_for_path(file)?;
     let mut feeds = tvec![];
     for i in 0..m.input_outlets()?.len() {
-        let c = if m.node(m.input_outlets()?[i].node).name == "filter" {
-            1
-        } else {
-            ch
+        let name = m.node(m.input_outlets()?[i].node).name.clone();
+        let (rows, cols) = (h.div_ceil(16) * 4, w.div_ceil(16) * 4);
+        let shape: TVec<usize> = match name.as_str() {
+            "left" | "right" => tvec![1, 3, rows * 4, cols * 4],
+            "filter" => tvec![1, 1, levels, rows, cols],
+            _ => tvec![1, ch, levels, rows, cols],
         };
-        let shape = [1, c, levels, h.div_ceil(16) * 4, w.div_ceil(16) * 4];
-        m.set_input_fact(i, f32::fact(shape).into())?;
+        m.set_input_fact(i, f32::fact(&shape).into())?;
         feeds.push(Tensor::zero::<f32>(&shape)?.into_tvalue());
     }
     let options = tract_onnx::tract_core::runtime::RunOptions {
