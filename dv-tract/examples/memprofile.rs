@@ -1,5 +1,5 @@
-//! Heap profile of one aggregator graph run, node by node: which op holds the peak, and what
-//! is alive then. A counting allocator tracks live heap bytes; each node's own high-water mark
+//! Heap and time profile of one bundle graph run, node by node: which op holds the peak, what
+//! is alive then, and which ops take the time. A counting allocator tracks live heap bytes; each node's own high-water mark
 //! (its scratch buffers included) is recorded while tract evaluates it.
 //!
 //! `cargo run --profile ci -p dv-tract --example memprofile -- models/bundle/aggregator.onnx 640 480 [TOP] [ORDER]`
@@ -124,10 +124,17 @@ fn main() -> TractResult<()> {
     for (layer, ms) in &layers {
         println!("{ms:>9.1}  {layer}");
     }
-    println!("{:>9} {:>9} {:>9}  node (op), by peak", "peak MiB", "after MiB", "ms");
-    rows.sort_by_key(|r| std::cmp::Reverse(r.0));
-    for (p, after, ms, name, op) in rows.iter().take(top) {
-        println!("{:>9.1} {:>9.1} {ms:>9.2}  {name} ({op})", mb(*p), mb(*after));
+    for by_time in [false, true] {
+        let what = if by_time { "time" } else { "peak" };
+        println!("{:>9} {:>9} {:>9}  node (op), by {what}", "peak MiB", "after MiB", "ms");
+        if by_time {
+            rows.sort_by(|a, b| b.2.total_cmp(&a.2));
+        } else {
+            rows.sort_by_key(|r| std::cmp::Reverse(r.0));
+        }
+        for (p, after, ms, name, op) in rows.iter().take(top) {
+            println!("{:>9.1} {:>9.1} {ms:>9.2}  {name} ({op})", mb(*p), mb(*after));
+        }
     }
     Ok(())
 }
