@@ -45,8 +45,9 @@ pub struct ModelArgs {
     /// faster for ~190 MB more RSS); 0 = off
     #[arg(long, default_value_t = 0, value_name = "MB")]
     pub retain: usize,
-    /// Run every aggregator layer in tract: otherwise their last (one-channel) convolution and
-    /// their first 1x1x1 convolution of the volume run in dv-core (faster; for comparisons)
+    /// Run every aggregator layer in tract: otherwise their convolutions of the volume (1x1x1
+    /// and stride-2 3x3x3) and their top (upsampling interleave, skip, head) run in dv-core
+    /// (faster, less memory; for comparisons)
     #[arg(long)]
     pub layers_in_graph: bool,
     /// Fail unless the model covers disparities up to this many pixels

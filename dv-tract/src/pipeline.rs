@@ -192,37 +192,23 @@ impl Graphs<'_> {
         let bad = |e| Error::Input(format!("a peeled layer's output: {e}"));
         let mut t = Tensor::zero::<f32>(&p.shape).map_err(bad)?;
         let filter = if p.filtered { w } else { None };
-        let outputs = p.bias.len();
         let mut view = t.try_as_plain_ram_mut().map_err(bad)?;
         let out = view.as_slice_mut::<f32>().map_err(bad)?;
-        let per = outputs.div_ceil(self.threads.clamp(1, outputs.max(1)));
-        let per_output = out.len() / outputs.max(1);
-        let band = |o: usize, out: &mut [f32]| -> std::result::Result<(), dv_core::Error> {
-            let channels = o..o + out.len() / per_output.max(1);
-            match p.layer {
-                FirstLayer::Pointwise => {
-                    let mut scratch = vec![0.0f32; dv_core::Pointwise::scratch_len(v)];
-                    p.pointwise()?.run(v, filter, channels, out, &mut scratch)
-                }
-                FirstLayer::Down => {
-                    let mut scratch = vec![0.0f32; dv_core::Down::scratch_len(v)];
-                    p.down()?.run(v, filter, channels, out, &mut scratch)
-                }
-            }
+        let per_output = out.len() / p.bias.len().max(1);
+        let scratch = match p.layer {
+            FirstLayer::Pointwise => dv_core::Pointwise::scratch_len(v),
+            FirstLayer::Down => dv_core::Down::scratch_len(v),
         };
-        let r = if per >= outputs || per_output == 0 {
-            band(0, out)
-        } else {
-            std::thread::scope(|s| {
-                let band = &band;
-                let jobs: Vec<_> = out
-                    .chunks_mut(per * per_output)
-                    .enumerate()
-                    .map(|(i, c)| s.spawn(move || band(i * per, c)))
-                    .collect();
-                join_bands(jobs)
-            })
-        };
+        let r = in_bands(
+            self.threads,
+            out,
+            per_output,
+            scratch,
+            |channels, out, scratch| match p.layer {
+                FirstLayer::Pointwise => p.pointwise()?.run(v, filter, channels, out, scratch),
+                FirstLayer::Down => p.down()?.run(v, filter, channels, out, scratch),
+            },
+        );
         r?;
         *match p.layer {
             FirstLayer::Pointwise => &mut self.pointwise_time,
@@ -256,46 +242,23 @@ impl Graphs<'_> {
         let r = match &planned.tail {
             None => {
                 let x = graph::output_f32(file, &out[0], &[1, head.channels(), LEVELS, rows, cols])?;
-                self.bands(cost, plane, |planes, c| head.run(x, dims, planes, c))
+                in_bands(self.threads, cost, plane, 0, |planes, c, _| {
+                    head.run(x, dims, planes, c)
+                })
             }
             Some(tail) => {
                 let phases = graph::output_f32(file, &out[0], &tail.phases)?;
                 let top = dv_core::UpsampleHead::new(tail.skip.pointwise()?, head)?;
                 let (v, w) = vw;
                 let filter = if tail.skip.filtered { w } else { None };
-                let len = dv_core::UpsampleHead::scratch_len(v, top.channels());
-                self.bands(cost, plane, |planes, c| {
-                    top.run(phases, v, filter, planes, c, &mut vec![0.0f32; len])
+                let scratch = dv_core::UpsampleHead::scratch_len(v, top.channels());
+                in_bands(self.threads, cost, plane, scratch, |planes, c, s| {
+                    top.run(phases, v, filter, planes, c, s)
                 })
             }
         };
         self.head_time += t0.elapsed();
         Ok(r?)
-    }
-
-    /// `f` over `cost` split into bands of whole planes (`plane` values each), one per thread.
-    fn bands<F>(&self, cost: &mut [f32], plane: usize, f: F) -> std::result::Result<(), dv_core::Error>
-    where
-        F: Fn(std::ops::Range<usize>, &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
-    {
-        let levels = cost.len() / plane.max(1);
-        let bands = self.threads.clamp(1, levels.max(1));
-        if bands == 1 || cost.len() != levels * plane {
-            return f(0..levels, cost);
-        }
-        let per = levels.div_ceil(bands);
-        std::thread::scope(|s| {
-            let f = &f;
-            let jobs: Vec<_> = cost
-                .chunks_mut(per * plane)
-                .enumerate()
-                .map(|(i, c)| {
-                    let planes = i * per..i * per + c.len() / plane;
-                    s.spawn(move || f(planes, c))
-                })
-                .collect();
-            join_bands(jobs)
-        })
     }
 }
 
@@ -362,6 +325,43 @@ impl Aggregator for Graphs<'_> {
         self.regress_time += t0.elapsed();
         r
     }
+}
+
+/// `f(units, band, scratch)` over `out` split into bands of whole units (`unit` values each:
+/// output channels or cost levels), one band per thread (`threads`), each with its own
+/// `scratch` f32s. The scratch is allocated here, in the calling thread: band threads that
+/// allocate get allocator arenas of their own, whose freed memory stays resident.
+fn in_bands<F>(
+    threads: usize,
+    out: &mut [f32],
+    unit: usize,
+    scratch: usize,
+    f: F,
+) -> std::result::Result<(), dv_core::Error>
+where
+    F: Fn(std::ops::Range<usize>, &mut [f32], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
+{
+    let units = out.len().checked_div(unit).unwrap_or(0);
+    let bands = threads.clamp(1, units.max(1));
+    let mut scratch_all = vec![0.0f32; scratch.max(1) * bands];
+    if bands == 1 || units * unit != out.len() {
+        // One band (or a length that is not whole units, which `f` reports).
+        return f(0..units, out, &mut scratch_all[..scratch]);
+    }
+    let per = units.div_ceil(bands);
+    std::thread::scope(|s| {
+        let f = &f;
+        let jobs: Vec<_> = out
+            .chunks_mut(per * unit)
+            .zip(scratch_all.chunks_mut(scratch.max(1)))
+            .enumerate()
+            .map(|(i, (band, sc))| {
+                let range = i * per..i * per + band.len() / unit;
+                s.spawn(move || f(range, band, &mut sc[..scratch]))
+            })
+            .collect();
+        join_bands(jobs)
+    })
 }
 
 /// Waits for every band of a `dv-core` kernel split across threads; the first error wins. A
