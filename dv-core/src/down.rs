@@ -270,6 +270,7 @@ fn block<const N: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testutil::lcg;
     use crate::volume::VolumeData;
     use half::f16;
 
@@ -306,16 +307,6 @@ mod tests {
             }
         }
         out
-    }
-
-    fn lcg(seed: u32, n: usize) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-            })
-            .collect()
     }
 
     #[test]

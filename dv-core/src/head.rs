@@ -188,6 +188,7 @@ fn planes_loop(job: Job<'_>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testutil::lcg;
 
     /// The convolution written out term by term from its definition, in f64.
     fn naive(x: &[f32], w: &[f32], bias: f32, (levels, rows, cols): (usize, usize, usize)) -> Vec<f64> {
@@ -212,16 +213,6 @@ mod tests {
             }
         }
         out
-    }
-
-    fn lcg(seed: u32, n: usize) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-            })
-            .collect()
     }
 
     #[test]

@@ -85,3 +85,18 @@ pub use schedule::{Schedule, MAX_STEPS, T};
 pub use upsample::UpsampleHead;
 pub use volume::{Features, Recipe, VolumeData, VolumeView};
 pub use workspace::Workspace;
+
+/// Helpers of the unit tests.
+#[cfg(test)]
+pub(crate) mod testutil {
+    /// `n` pseudo-random values in `[-0.5, 0.5)` from `seed` (a 32-bit LCG).
+    pub(crate) fn lcg(seed: u32, n: usize) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+            })
+            .collect()
+    }
+}

@@ -102,7 +102,17 @@ impl<'a> UpsampleHead<'a> {
         let (ring, rest) = scratch.split_at_mut(c * RING * plane);
         let (skip_rows, volume_rows) = rest.split_at_mut(c * w);
         let mut level = |l: Option<usize>, slot: usize, ring: &mut [f32]| match l {
-            Some(l) => self.level(phases, v, filter, l, ring, slot, (skip_rows, volume_rows)),
+            Some(l) => level_any(Level {
+                top: *self,
+                phases,
+                v,
+                filter,
+                l,
+                ring,
+                slot,
+                skip_rows: &mut *skip_rows,
+                volume_rows: &mut *volume_rows,
+            }),
             None => (0..c).for_each(|k| ring[(k * RING + slot) * plane..][..plane].fill(0.0)),
         };
         let inside = |l: usize| l.checked_sub(1).filter(|&l| l < levels);
@@ -124,35 +134,9 @@ impl<'a> UpsampleHead<'a> {
         }
         Ok(())
     }
-
-    /// Feature level `l`, all channels, into ring `slot`: row by row the skip mix, then
-    /// `relu(P + relu(skip))` with each full-resolution column taken from its phase.
-    #[allow(clippy::too_many_arguments)] // one row's buffers; private
-    fn level(
-        &self,
-        phases: &[f32],
-        v: &VolumeView<'_>,
-        filter: Option<&[f32]>,
-        l: usize,
-        ring: &mut [f32],
-        slot: usize,
-        (skip_rows, volume_rows): (&mut [f32], &mut [f32]),
-    ) {
-        level_any(Level {
-            top: *self,
-            phases,
-            v,
-            filter,
-            l,
-            ring,
-            slot,
-            skip_rows,
-            volume_rows,
-        });
-    }
 }
 
-/// One feature level with its lengths checked.
+/// Feature level `l`, all channels, into ring `slot`, its lengths checked.
 struct Level<'a, 'v> {
     top: UpsampleHead<'a>,
     phases: &'a [f32],
@@ -170,6 +154,8 @@ crate::simd::avx2_dispatch!(
     fn level_any(job: Level<'_, '_>) => level_rows
 );
 
+/// Row by row the skip mix, then `relu(P + relu(skip))` with each full-resolution column
+/// taken from its phase.
 #[inline(always)]
 fn level_rows(job: Level<'_, '_>) {
     let Level {
@@ -207,18 +193,9 @@ fn level_rows(job: Level<'_, '_>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testutil::lcg;
     use crate::volume::VolumeData;
     use half::f16;
-
-    fn lcg(seed: u32, n: usize) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-            })
-            .collect()
-    }
 
     /// The unfused form: the skip over the whole volume, the interleave and ReLUs written
     /// out, then the head on the full feature volume.

@@ -1088,6 +1088,57 @@ mod tests {
         }
     }
 
+    /// `relu(up(P) + relu(S))` for C = 1 and 2×2×2 phases, the interleave written as the
+    /// exported graphs write it, with `moves` as its three axis moves (every axis of the
+    /// 8-D tensor has size 2, so any moves keep the shapes).
+    fn top_model(moves: [(usize, usize); 3]) -> TractResult<(TypedModel, Vec<Feed>)> {
+        use tract_nnef::tract_core::ops::{change_axes::AxisOp, math};
+        let mut m = TypedModel::default();
+        let p = m.add_source("phases", f32::fact([1, 8, 2, 2, 2]))?;
+        let skip = m.add_source("skip", f32::fact([1, 1, 4, 4, 4]))?;
+        let zero = m.add_const("zero", Tensor::zero::<f32>(&[1, 1, 1, 1, 1])?)?;
+        let d = |v: &[usize]| v.iter().map(|&x| x.to_dim()).collect::<TVec<_>>();
+        let mut x = m.wire_node("split", AxisOp::Reshape(1, d(&[8]), d(&[1, 2, 2, 2])), &[p])?[0];
+        for (i, (from, to)) in moves.into_iter().enumerate() {
+            x = m.wire_node(format!("move{i}"), AxisOp::Move(from, to), &[x])?[0];
+        }
+        for (i, at) in [2, 3, 4].into_iter().enumerate() {
+            x = m.wire_node(format!("merge{i}"), AxisOp::Reshape(at, d(&[2, 2]), d(&[4])), &[x])?[0];
+        }
+        let s = m.wire_node("skip_relu", math::max(), &[skip, zero])?[0];
+        let sum = m.wire_node("add", math::add(), &[x, s])?[0];
+        let out = m.wire_node("relu", math::max(), &[sum, zero])?[0];
+        m.outputs = vec![out];
+        let layer = PeeledInput {
+            layer: FirstLayer::Pointwise,
+            weights: vec![1.0],
+            bias: vec![0.0],
+            filtered: false,
+            shape: vec![1, 1, 4, 4, 4],
+        };
+        Ok((m, vec![Feed::Input(0), Feed::Layer(layer)]))
+    }
+
+    #[test]
+    fn the_top_is_peeled_only_for_the_parity_interleave() {
+        // The exported graphs' moves: [c, pd, ph, pw, d, h, w] → [c, d, pd, h, ph, w, pw].
+        let (mut m, feeds) = top_model([(5, 2), (6, 4), (6, 7)]).unwrap();
+        let tail = PeeledTail::peel(&mut m, &feeds).expect("interleave recognised");
+        assert_eq!(tail.phases, [1, 8, 2, 2, 2]);
+        assert_eq!(m.outputs, [m.inputs[0]], "the model now ends at the phases");
+        // Same shapes, other permutations: the parities land elsewhere, nothing is peeled.
+        for moves in [
+            [(5, 2), (6, 4), (4, 6)],
+            [(5, 2), (4, 6), (6, 7)],
+            [(2, 5), (6, 4), (6, 7)],
+        ] {
+            let (mut m, feeds) = top_model(moves).unwrap();
+            let before = m.outputs.clone();
+            assert!(PeeledTail::peel(&mut m, &feeds).is_none(), "{moves:?}");
+            assert_eq!(m.outputs, before);
+        }
+    }
+
     #[test]
     fn axis_chains_map_indices_like_the_tensors() {
         use tract_nnef::tract_core::ops::change_axes::AxisOp;
