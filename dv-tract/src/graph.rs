@@ -627,6 +627,22 @@ pub(crate) struct Planned {
     pub(crate) tail: Option<PeeledTail>,
 }
 
+/// Keeps tract off its Intel AMX int8 matrix kernel (`avx512amx_mmm_i32_16x16`) on CPUs that
+/// have AMX: in tract-linalg 0.23.10 it faults now and then on a `tileloaddt1` of the packed
+/// right-hand operand (`dv-tract`'s `tests/head.rs`, int8 plan next to an f32 one: SIGSEGV in
+/// about 1 run in 40 on this project's Sapphire Rapids build machine, gdb backtrace in the
+/// tract kernel). Without it tract uses its AVX-512 VNNI int8 kernels, exact integer sums as
+/// well, so the same results. Set as a process-wide tract config value, below the
+/// environment: `TRACT_CPU_ISA` set by the user wins. It takes effect only if no tract kernel
+/// was chosen in this process before (tract probes the instruction set once).
+fn avoid_amx_int8() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // Fails only when another config already set a different value: that one is kept.
+        let _ = tract_nnef::tract_core::knobs::set_config_global("TRACT_CPU_ISA", "-amx-int8");
+    });
+}
+
 /// A parsed graph with its interface checked against `model.toml`.
 pub(crate) struct Graph {
     pub(crate) file: String,
@@ -684,6 +700,7 @@ impl Graph {
     /// Parses `file` (the spec's file, or its int8 variant; for NNEF bundles, one file per
     /// size in `sizes`) and checks its input/output names.
     pub(crate) fn parse(bundle: &Bundle, spec: &GraphSpec, file: &str) -> Result<Graph> {
+        avoid_amx_int8();
         let sizes = &bundle.manifest().sizes;
         let source = if file.ends_with(NNEF_EXT) {
             if sizes.is_empty() {
@@ -1137,6 +1154,13 @@ mod tests {
             assert!(PeeledTail::peel(&mut m, &feeds).is_none(), "{moves:?}");
             assert_eq!(m.outputs, before);
         }
+    }
+
+    #[test]
+    fn graphs_keep_tract_off_amx_int8() {
+        use tract_linalg::isa::{native, Isa};
+        planned("bundle", true);
+        assert!(!native().has(Isa::X86_64AmxInt8), "{:?}", native());
     }
 
     #[test]
