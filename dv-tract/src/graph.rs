@@ -634,13 +634,17 @@ pub(crate) struct Planned {
 /// tract kernel). Without it tract uses its AVX-512 VNNI int8 kernels, exact integer sums as
 /// well, so the same results. Set as a process-wide tract config value, below the
 /// environment: `TRACT_CPU_ISA` set by the user wins. It takes effect only if no tract kernel
-/// was chosen in this process before (tract probes the instruction set once).
+/// was chosen in this process before (tract probes the instruction set once). x86-64 only:
+/// tract panics on a feature token of another architecture.
 fn avoid_amx_int8() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        // Fails only when another config already set a different value: that one is kept.
-        let _ = tract_nnef::tract_core::knobs::set_config_global("TRACT_CPU_ISA", "-amx-int8");
-    });
+    #[cfg(target_arch = "x86_64")]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            // Fails only when another config already set a different value: that one is kept.
+            let _ = tract_nnef::tract_core::knobs::set_config_global("TRACT_CPU_ISA", "-amx-int8");
+        });
+    }
 }
 
 /// A parsed graph with its interface checked against `model.toml`.
@@ -1156,6 +1160,7 @@ mod tests {
         }
     }
 
+    #[cfg(target_arch = "x86_64")]
     #[test]
     fn graphs_keep_tract_off_amx_int8() {
         use tract_linalg::isa::{native, Isa};
