@@ -174,6 +174,9 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
             if a.model.layers_in_graph {
                 cmd.arg("--layers-in-graph");
             }
+            if a.model.keep_heap {
+                cmd.arg("--keep-heap");
+            }
             if let Some(m) = &a.model.model {
                 cmd.arg("--model").arg(m);
             }

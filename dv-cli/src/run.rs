@@ -50,6 +50,10 @@ pub struct ModelArgs {
     /// (faster, less memory; for comparisons)
     #[arg(long)]
     pub layers_in_graph: bool,
+    /// Leave the C allocator's policy alone (glibc keeps freed memory resident): frames ~4 %
+    /// faster, peak RSS ~40 MB higher at 640x480 (dv-tract/README.md, "Memory")
+    #[arg(long)]
+    pub keep_heap: bool,
     /// Fail unless the model covers disparities up to this many pixels
     #[arg(long, value_name = "PX")]
     pub max_disp: Option<f32>,
@@ -175,6 +179,7 @@ impl ModelArgs {
             precision: self.precision,
             threads: self.threads as usize,
             layers_in_graph: self.layers_in_graph,
+            lean_heap: !self.keep_heap,
         };
         Pipeline::new(bundle, options).context("cannot prepare the model")
     }

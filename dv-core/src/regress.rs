@@ -143,11 +143,15 @@ fn geometric_run(e: f32, r: f32) -> [f32; 4] {
 /// Without `with_u` the uncertainty is skipped (returned as 0); a run-time flag, not a
 /// const parameter, so the (large, inlined) row loop exists once in the binary.
 #[inline(always)]
-fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>, with_u: bool) -> (f32, f32) {
+fn pixel<const L: usize>(c: &[f64], s: &mut Scratch<L>, with_u: bool) -> (f32, f32) {
     let n = L - 1; // segments
-                   // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger
-                   // side; one element-wise loop, then a four-lane maximum.
-    for k in 0..n {
+    // Every per-segment loop runs over all `L` slots (a whole number of vectors for L = 48):
+    // slot `n` reads the padding value `c[L]` and is overwritten afterwards with the clamped
+    // ends, which is cheaper than the scalar remainder a loop over `L − 1` slots would leave.
+    let c = &c[..L + 1];
+    // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger
+    // side; one element-wise loop, then a four-lane maximum.
+    for k in 0..L {
         let (a, b) = (c[k], c[k + 1]);
         let (near_a, near_b) = (0.875 * a + 0.125 * b, 0.125 * a + 0.875 * b);
         s.peak[k] = if near_b > near_a { near_b } else { near_a };
@@ -156,7 +160,7 @@ fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>, with_u: bool) -> (f32
     let m = fold4(L, f64::NEG_INFINITY, |k| s.peak[k], |a, b| if b > a { b } else { a });
     // Arguments relative to the max, formed in f64, are ≤ 0 (up to rounding): each f32 `exp`
     // is accurate to an ulp or two. All arguments first, then one contiguous `exp` loop.
-    for k in 0..n {
+    for k in 0..L {
         let (a, delta) = (c[k] - m, c[k + 1] - c[k]);
         let up = delta >= 0.0;
         s.args[0][k] = (a + 0.125 * delta + if up { 0.75 * delta } else { 0.0 }) as f32;
@@ -169,7 +173,7 @@ fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>, with_u: bool) -> (f32
         *v = exp_nonpositive(*v);
     }
     let (e_first, e_last) = (s.args[0][n] as f64, s.args[1][n] as f64);
-    for k in 0..n {
+    for k in 0..L {
         let [t0, t1, t2, t3] = geometric_run(s.args[0][k], s.args[1][k]);
         let mass = (t0 + t1) + (t2 + t3);
         // Σ i·t_i, i = distance from the largest. Falling: the largest is at j = 0, so
@@ -178,11 +182,13 @@ fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>, with_u: bool) -> (f32
         s.mass[k] = mass as f64;
         s.moment[k] = (by_distance + s.up[k] * (3.0 * mass - 2.0 * by_distance)) as f64;
     }
+    // Slot `n` holds the ends, counted on their own below.
+    (s.mass[n], s.moment[n]) = (0.0, 0.0);
 
     // f64 sums of f32 terms: the first moment about 0 loses nothing that matters (~1e-14 px).
     let last = (4 * L - 2) as f64;
-    let total = 2.0 * (e_first + e_last) + sum4(n, |k| s.mass[k]);
-    let first = e_first + e_last * (2.0 * last + 1.0) + sum4(n, |k| s.mass[k] * s.start[k] + s.moment[k]);
+    let total = 2.0 * (e_first + e_last) + sum4(L, |k| s.mass[k]);
+    let first = e_first + e_last * (2.0 * last + 1.0) + sum4(L, |k| s.mass[k] * s.start[k] + s.moment[k]);
     let d = first / total;
     if !with_u {
         return (d as f32, 0.0);
@@ -192,7 +198,7 @@ fn pixel<const L: usize>(c: &[f64; L], s: &mut Scratch<L>, with_u: bool) -> (f32
     // segment with start < d < start + 3.
     let below = |p: f64| (d - p).max(0.0);
     let mut half = e_first * (below(0.0) + below(1.0)) + e_last * (below(last) + below(last + 1.0));
-    half += sum4(n, |k| {
+    half += sum4(L, |k| {
         let whole = if s.start[k] + 3.0 <= d { 1.0 } else { 0.0 };
         whole * (s.mass[k] * (d - s.start[k]) - s.moment[k])
     });
@@ -292,7 +298,8 @@ fn rows<const L: usize>(job: Job<'_>) {
     let (h, w, cols) = (grid.h(), grid.w(), pixels.cols(grid));
     // The column is interpolated in f64: with two near-equal modes far apart the disparity
     // moves ~30 px per unit of logit difference, so f32 interpolation error would show.
-    let mut col = [0.0f64; L];
+    // The column and one padding slot (`pixel` reads `L + 1` values).
+    let mut col = [[0.0f64; L]; 2];
     let mut scratch = Scratch::<L>::new();
     // `rows[i]` = the vertical interpolation of cell `x_start + i` for this output row.
     let mut rows = [[0.0f64; L]; TILE];
@@ -315,10 +322,10 @@ fn rows<const L: usize>(job: Job<'_>) {
                 }
             }
             let (a, b, fx) = (&rows[x0 - x_start], &rows[x1 - x_start], fx as f64);
-            for ((v, &p), &q) in col.iter_mut().zip(a).zip(b) {
+            for ((v, &p), &q) in col[0].iter_mut().zip(a).zip(b) {
                 *v = p + fx * (q - p);
             }
-            let (d, u) = pixel::<L>(&col, &mut scratch, with_u);
+            let (d, u) = pixel::<L>(col.as_flattened(), &mut scratch, with_u);
             disparity[row * cols + c] = d;
             if with_u {
                 uncertainty[row * cols + c] = u;

@@ -221,6 +221,41 @@ impl<A> RetainLarge<A> {
     }
 }
 
+/// Returns the C heap's free pages to the OS (glibc: `malloc_trim(0)`, which also releases
+/// whole free pages inside the heap, not only at its top); true if the C library has the call
+/// and released something. A no-op returning false elsewhere (musl, other systems).
+pub fn trim_heap() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: `malloc_trim` only walks glibc's own free lists; any thread may call it.
+        unsafe { libc::malloc_trim(0) == 1 }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
+/// Has the C heap serve blocks of at least `bytes` straight from the OS and return them on
+/// free (glibc: `mallopt(M_MMAP_THRESHOLD)`, which also stops glibc raising that threshold
+/// after each large free, the behaviour that parks freed volume-sized tensors in the heap).
+/// Process-wide; true if the C library took it, false elsewhere (musl, other systems).
+pub fn map_large_blocks(bytes: usize) -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        let Ok(bytes) = libc::c_int::try_from(bytes) else {
+            return false;
+        };
+        // SAFETY: `mallopt` only sets a glibc tunable; any thread may call it.
+        unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, bytes) == 1 }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        let _ = bytes;
+        false
+    }
+}
+
 impl<A: GlobalAlloc> RetainLarge<A> {
     /// Frees every retained block back to the inner allocator (e.g. after the last frame of
     /// a size, to return the memory to the OS).

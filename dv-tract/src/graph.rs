@@ -977,7 +977,13 @@ pub(crate) fn run(
     file: &str,
     executor: &Option<tract_linalg::multithread::Executor>,
     inputs: TVec<TValue>,
+    trim_heap: bool,
 ) -> Result<TVec<TValue>> {
+    if trim_heap {
+        // The previous run's freed tensors lie in holes glibc keeps resident; the next run's
+        // peak would stack on them (`Options::lean_heap`).
+        crate::alloc::trim_heap();
+    }
     let go = || plan.run(inputs).map_err(|e| graph_err(file, e));
     let out = match executor {
         Some(ex) => tract_linalg::multithread::multithread_tract_scope(ex.clone(), go),

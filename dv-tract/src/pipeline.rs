@@ -48,7 +48,20 @@ pub struct Options {
     /// `dv_core::pointwise` and a stride-2 3×3×3 one by `dv_core::down` (same result within
     /// f32 rounding; for comparisons).
     pub layers_in_graph: bool,
+    /// Keep peak RSS near the live heap: [`Pipeline::new`] has the C heap map blocks of 32 MB
+    /// and more straight from the OS ([`crate::alloc::map_large_blocks`], process-wide) and
+    /// each graph run starts by handing free heap pages back ([`crate::alloc::trim_heap`]).
+    /// glibc otherwise keeps earlier runs' freed tensors resident and the next run's peak
+    /// stacks on them (640×480, 1 thread: ~130–140 instead of ~170–195 MB, frames ~3–7 % slower;
+    /// dv-tract/README.md). No effect where the C library has neither call (musl: the
+    /// static builds).
+    pub lean_heap: bool,
 }
+
+/// The C heap's mmap threshold under [`Options::lean_heap`]: what matters is that it is
+/// fixed (glibc stops raising it, and its trim threshold with it, after large frees); 8 MB
+/// to 1 GB all gave 127–139 MB at 640×480, the lower ones with more page faults.
+const LEAN_HEAP_MMAP_BYTES: usize = 32 << 20;
 
 /// Most threads accepted by [`Options::threads`].
 pub const MAX_THREADS: usize = 256;
@@ -61,6 +74,7 @@ impl Default for Options {
             precision: Precision::F32,
             threads: 1,
             layers_in_graph: false,
+            lean_heap: true,
         }
     }
 }
@@ -153,6 +167,7 @@ struct Graphs<'p> {
     agg_file: &'p str,
     executor: &'p Option<Executor>,
     threads: usize,
+    lean_heap: bool,
     shape: [usize; 5],
     base_time: Duration,
     passes: Vec<Duration>,
@@ -270,7 +285,7 @@ impl Aggregator for Graphs<'_> {
         let plans = self.plans;
         let planned = &plans.base;
         let inputs = self.inputs(&planned.plan, &planned.feeds, v, None)?;
-        let out = graph::run(&planned.plan, self.base_file, self.executor, inputs)?;
+        let out = graph::run(&planned.plan, self.base_file, self.executor, inputs, self.lean_heap)?;
         self.cost(self.base_file, planned, out, (v, None), cost)?;
         self.base_time = t0.elapsed();
         Ok(())
@@ -281,7 +296,7 @@ impl Aggregator for Graphs<'_> {
         let plans = self.plans;
         let planned = &plans.aggregator;
         let inputs = self.inputs(&planned.plan, &planned.feeds, v, Some(w))?;
-        let out = graph::run(&planned.plan, self.agg_file, self.executor, inputs)?;
+        let out = graph::run(&planned.plan, self.agg_file, self.executor, inputs, self.lean_heap)?;
         self.cost(self.agg_file, planned, out, (v, Some(w)), cost)?;
         self.passes.push(t0.elapsed());
         Ok(())
@@ -399,6 +414,9 @@ impl Pipeline {
                 "threads = {}: use 1 to {MAX_THREADS}",
                 options.threads
             )));
+        }
+        if options.lean_heap {
+            crate::alloc::map_large_blocks(LEAN_HEAP_MMAP_BYTES);
         }
         let g = bundle.manifest().graphs.clone();
         let file = |f: &str| match options.precision {
@@ -525,7 +543,7 @@ impl Pipeline {
             graph::input(plan, 0, &shape, left)?.into(),
             graph::input(plan, 1, &shape, right)?.into()
         ];
-        let out = graph::run(plan, file, &self.executor, inputs)?;
+        let out = graph::run(plan, file, &self.executor, inputs, self.options.lean_heap)?;
         let v = &self.bundle.manifest().volume;
         let (h, w) = (ph / 4, pw / 4);
         let mut maps: [Vec<f32>; 4] = Default::default();
@@ -568,6 +586,7 @@ impl Pipeline {
             agg_file: &self.aggregator.file,
             executor: &self.executor,
             threads: self.options.threads,
+            lean_heap: self.options.lean_heap,
             shape: [1, channels, LEVELS, grid.h(), grid.w()],
             base_time: Duration::ZERO,
             passes: Vec::new(),
