@@ -115,7 +115,7 @@ fn fold4(n: usize, init: f64, mut f: impl FnMut(usize) -> f64, op: impl Fn(f64, 
     for (i, kk) in (k..n).enumerate() {
         acc[i] = op(acc[i], f(kk));
     }
-    op(op(acc[0], acc[1]), op(acc[2], acc[3]))
+    op(op(acc[0], acc[2]), op(acc[1], acc[3]))
 }
 
 /// Sum of `f(k)` over `k < n` in four f64 lanes.
@@ -145,27 +145,28 @@ fn geometric_run(e: f32, r: f32) -> [f32; 4] {
 #[inline(always)]
 fn pixel<const L: usize>(c: &[f64], s: &mut Scratch<L>, with_u: bool) -> (f32, f32) {
     let n = L - 1; // segments
-    // Every per-segment loop runs over all `L` slots (a whole number of vectors for L = 48):
-    // slot `n` reads the padding value `c[L]` and is overwritten afterwards with the clamped
-    // ends, which is cheaper than the scalar remainder a loop over `L − 1` slots would leave.
+                   // Every per-segment loop runs over all `L` slots (a whole number of vectors for L = 48):
+                   // slot `n` reads the padding value `c[L]` and is overwritten afterwards with the clamped
+                   // ends, which is cheaper than the scalar remainder a loop over `L − 1` slots would leave.
     let c = &c[..L + 1];
-    // Largest upsampled logit: the clamped ends, and each segment's end nearest its larger
-    // side; one element-wise loop, then a four-lane maximum.
+    // Each segment's largest upsampled logit (its term nearest the larger end: `a + Δ/8`,
+    // plus `3Δ/4` when rising), its ratio argument `−|Δ|/4` and direction in one pass; then
+    // the overall largest, with the clamped ends (slot `n`).
     for k in 0..L {
         let (a, b) = (c[k], c[k + 1]);
-        let (near_a, near_b) = (0.875 * a + 0.125 * b, 0.125 * a + 0.875 * b);
-        s.peak[k] = if near_b > near_a { near_b } else { near_a };
+        let delta = b - a;
+        let rise = 0.75 * delta;
+        s.peak[k] = a + 0.125 * delta + if rise > 0.0 { rise } else { 0.0 };
+        s.args[1][k] = (-0.25 * delta.abs()) as f32;
+        s.up[k] = if delta >= 0.0 { 1.0 } else { 0.0 };
     }
     s.peak[n] = if c[L - 1] > c[0] { c[L - 1] } else { c[0] };
     let m = fold4(L, f64::NEG_INFINITY, |k| s.peak[k], |a, b| if b > a { b } else { a });
-    // Arguments relative to the max, formed in f64, are ≤ 0 (up to rounding): each f32 `exp`
-    // is accurate to an ulp or two. All arguments first, then one contiguous `exp` loop.
+    // Arguments relative to the max, formed in f64, are ≤ 0 (exactly 0 at the max, so the
+    // largest term is exactly 1 and the sum never vanishes): each f32 `exp` is accurate to an
+    // ulp or two. All arguments first, then one contiguous `exp` loop.
     for k in 0..L {
-        let (a, delta) = (c[k] - m, c[k + 1] - c[k]);
-        let up = delta >= 0.0;
-        s.args[0][k] = (a + 0.125 * delta + if up { 0.75 * delta } else { 0.0 }) as f32;
-        s.args[1][k] = (-0.25 * delta.abs()) as f32;
-        s.up[k] = if up { 1.0 } else { 0.0 };
+        s.args[0][k] = (s.peak[k] - m) as f32;
     }
     s.args[0][n] = (c[0] - m) as f32; // D = 0, 1
     s.args[1][n] = (c[L - 1] - m) as f32; // D = 4L − 2, 4L − 1

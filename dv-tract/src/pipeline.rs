@@ -59,8 +59,9 @@ pub struct Options {
 }
 
 /// The C heap's mmap threshold under [`Options::lean_heap`]: what matters is that it is
-/// fixed (glibc stops raising it, and its trim threshold with it, after large frees); 8 MB
-/// to 1 GB all gave 127–139 MB at 640×480, the lower ones with more page faults.
+/// fixed (glibc stops raising it, and its trim threshold with it, after large frees). 8, 16
+/// and 32 MB gave 127–142 MB at 640×480, the lower ones with more page faults; 32 MB is the
+/// most 64-bit glibc accepts.
 const LEAN_HEAP_MMAP_BYTES: usize = 32 << 20;
 
 /// Most threads accepted by [`Options::threads`].

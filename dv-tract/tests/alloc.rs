@@ -1,5 +1,6 @@
 //! `RetainLarge` as this test binary's global allocator: large blocks are reused by class,
-//! zeroed when asked, kept only within the budget, and safe across threads.
+//! zeroed when asked, kept only within the budget, and safe across threads; and the lean-heap
+//! calls (`map_large_blocks`, `trim_heap`).
 
 use dv_tract::alloc::RetainLarge;
 use std::alloc::System;
@@ -78,4 +79,48 @@ fn threads_allocating_large_blocks_see_their_own_data() {
             });
         }
     });
+}
+
+/// Resident bytes of this process (`/proc/self/statm`), where Linux reports them.
+fn resident() -> Option<usize> {
+    let s = std::fs::read_to_string("/proc/self/statm").ok()?;
+    let pages: usize = s.split_whitespace().nth(1)?.parse().ok()?;
+    Some(pages * 4096)
+}
+
+/// `Options::lean_heap`'s two calls: under glibc a block past the threshold set by
+/// `map_large_blocks` is resident while used and gone from RSS once freed; elsewhere both
+/// calls report that they did nothing.
+#[test]
+fn lean_heap_calls_hand_large_blocks_back_to_the_os() {
+    use dv_tract::alloc::{map_large_blocks, trim_heap};
+    use std::alloc::{GlobalAlloc, Layout};
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let glibc = cfg!(all(target_os = "linux", target_env = "gnu"));
+    assert!(!map_large_blocks(usize::MAX), "a threshold past c_int is refused");
+    assert_eq!(map_large_blocks(1 << 20), glibc);
+    if !glibc {
+        assert!(!trim_heap());
+        return;
+    }
+    let size = 24 << 20;
+    let layout = Layout::from_size_align(size, 64).expect("layout");
+    let before = resident().expect("statm");
+    #[allow(unsafe_code)]
+    // SAFETY: a non-zero layout; the block is written within its size and freed once, with
+    // the same layout, straight to the C heap (not through the retaining global allocator).
+    let touched = unsafe {
+        let p = System.alloc(layout);
+        assert!(!p.is_null());
+        std::ptr::write_bytes(p, 1, size);
+        let touched = resident().expect("statm");
+        System.dealloc(p, layout);
+        touched
+    };
+    let after = resident().expect("statm");
+    assert!(touched >= before + size - (1 << 20), "{before} -> {touched}");
+    assert!(after + size - (1 << 20) <= touched, "freed: {touched} -> {after}");
+    trim_heap(); // whatever it releases, it must not disturb the heap
+    let v = vec![3u8; 1 << 16];
+    assert!(v.iter().all(|&b| b == 3));
 }

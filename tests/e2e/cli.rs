@@ -118,6 +118,9 @@ fn infer_pfm_equals_dv_tract_bit_for_bit_and_png_is_kitti() {
         s(&unc),
     ]);
     ok(&["infer", s(&l), s(&r), "-o", s(&png)]);
+    // The allocator policy changes where memory lives, never a bit of the result.
+    let kept = t.path().join("kept.pfm");
+    ok(&["infer", s(&l), s(&r), "-o", s(&kept), "--keep-heap"]);
     let (w, h, d) = read_pfm(&pfm);
     let want = direct(&l, &r, Some(default_preset()), 0);
     assert_eq!((w, h), (160, 64));
@@ -125,6 +128,7 @@ fn infer_pfm_equals_dv_tract_bit_for_bit_and_png_is_kitti() {
         d, want,
         "the binary must reproduce dv-tract exactly (same seed, same target)"
     );
+    assert_eq!(read_pfm(&kept).2, d, "--keep-heap changed the disparity");
     let k = image::open(&png).unwrap().into_luma16();
     let max_err = k
         .pixels()
