@@ -159,6 +159,31 @@ pub struct Pipeline {
     aggregator: Graph,
     executor: Option<Executor>,
     plans: HashMap<(usize, usize), Plans>,
+    /// The last frame's volume and sampler storage, reused by the next frame: fresh
+    /// allocations this large come from the OS each time, and first touching their pages
+    /// cost ~15 ms a frame at 640×480 (page faults and kernel zeroing).
+    frame_buffers: FrameBuffers,
+}
+
+/// Storage a frame needs whole, kept between frames (see `Pipeline::frame_buffers`).
+#[derive(Default)]
+struct FrameBuffers {
+    volume: Vec<f16>,
+    slab: Vec<f32>,
+}
+
+/// `buf` with exactly `len` elements: its own contents when the length already matches
+/// (`zeroed`: then overwritten with zeros), else zeros.
+fn reuse<T: Copy + Default>(mut buf: Vec<T>, len: usize, zeroed: bool) -> Vec<T> {
+    if buf.len() == len {
+        if zeroed {
+            buf.fill(T::default());
+        }
+        return buf;
+    }
+    buf.clear();
+    buf.resize(len, T::default());
+    buf
 }
 
 /// The bundle's graphs as a `dv-core` aggregator for one size.
@@ -436,6 +461,7 @@ impl Pipeline {
             aggregator,
             executor,
             plans: HashMap::new(),
+            frame_buffers: FrameBuffers::default(),
         })
     }
 
@@ -626,7 +652,9 @@ impl Pipeline {
             h: grid.h(),
             w: grid.w(),
         };
-        let mut volume = vec![f16::ZERO; recipe.channels() * LEVELS * grid.cells()];
+        // `build` writes every element, so last frame's values need no clearing.
+        let len = recipe.channels() * LEVELS * grid.cells();
+        let mut volume = reuse(std::mem::take(&mut self.frame_buffers.volume), len, false);
         build(&recipe, &feats, LEVELS, &mut volume)?;
         timings.volume = t0.elapsed();
         Ok(Front {
@@ -657,13 +685,15 @@ impl Pipeline {
         timings.pointwise = graphs.pointwise_time;
         timings.down = graphs.down_time;
         timings.sampler = t0.elapsed();
-        let disparity = f.crop(&d);
+        let (disparity, uncertainty) = (f.crop(&d), f.crop(&u));
+        let (width, height) = f.crop;
+        self.frame_buffers.volume = f.volume;
         Ok(Output {
-            width: f.crop.0,
-            height: f.crop.1,
+            width,
+            height,
             base: disparity.clone(),
             disparity,
-            uncertainty: f.crop(&u),
+            uncertainty,
             steps: Vec::new(),
             timings: Timings {
                 total: t_start.elapsed(),
@@ -688,8 +718,9 @@ impl Pipeline {
 
         let t0 = Instant::now();
         let sampler = Sampler::<LEVELS>::new(config.clone(), TimeBias::new(self.bundle.time_bias())?)?;
+        let slab_len = Workspace::<LEVELS>::len(f.grid, config);
+        let mut slab = reuse(std::mem::take(&mut self.frame_buffers.slab), slab_len, true);
         let mut graphs = self.graphs(f.pw, f.ph, f.channels, f.grid);
-        let mut slab = vec![0.0f32; Workspace::<LEVELS>::len(f.grid, config)];
         let mut ws = Workspace::<LEVELS>::new(f.grid, config, &mut slab)?;
         let keep = self.options.keep_steps;
         let mut steps = Vec::new();
@@ -727,7 +758,7 @@ impl Pipeline {
         timings.head = graphs.head_time;
         timings.pointwise = graphs.pointwise_time;
         timings.down = graphs.down_time;
-        Ok(Output {
+        let out = Output {
             width: f.crop.0,
             height: f.crop.1,
             disparity: f.crop(ws.disparity()),
@@ -738,7 +769,9 @@ impl Pipeline {
                 total: t_start.elapsed(),
                 ..timings
             },
-        })
+        };
+        self.frame_buffers = FrameBuffers { volume: f.volume, slab };
+        Ok(out)
     }
 }
 
