@@ -16,8 +16,11 @@
 //! on any x86-64, NEON on aarch64; with `std` on x86-64 an AVX2 copy is chosen at run time,
 //! bit-identical). criterion `regress` at 640×480: 228 → 99 ms against the previous
 //! one-`exp`-per-term form, then 99 → 86 ms with AVX2 and → 68 ms with the segment peaks in one
-//! element-wise loop and the moments taken about 0 (`cargo bench -p dv-core --features std
-//! --bench kernels -- regress`). The strided reads of the `[L][h][w]` cost happen
+//! element-wise loop and the moments taken about 0, → 63 ms (65 on that day's machine) with
+//! every loop over whole vectors (`cargo bench -p dv-core --features std --bench kernels --
+//! regress`). One `exp` per level instead of two per segment (58 ms) does not work: a level can
+//! exceed the largest upsampled logit, so products of per-level factors overflow on steep
+//! costs. The strided reads of the `[L][h][w]` cost happen
 //! once per cell and output row (the vertical interpolation of a tile of cells), not once per
 //! pixel.
 
