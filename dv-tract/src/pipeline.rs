@@ -52,9 +52,9 @@ pub struct Options {
     /// and more straight from the OS ([`crate::alloc::map_large_blocks`], process-wide) and
     /// each graph run starts by handing free heap pages back ([`crate::alloc::trim_heap`]).
     /// glibc otherwise keeps earlier runs' freed tensors resident and the next run's peak
-    /// stacks on them (640×480, 1 thread: ~130–140 instead of ~170–195 MB, frames ~3–7 % slower;
-    /// dv-tract/README.md). No effect where the C library has neither call (musl: the
-    /// static builds).
+    /// stacks on them (640×480, 1 thread: 127 instead of 163 MB, frames within a few %;
+    /// dv-tract/README.md, session 8). No effect where the C library has neither call (musl:
+    /// the static builds).
     pub lean_heap: bool,
 }
 
@@ -151,6 +151,9 @@ struct Plans {
 }
 
 /// A loaded bundle ready to run frames.
+///
+/// Between frames it keeps, besides the plans of each size it has run, the last frame's f16
+/// volume and sampler workspace for reuse (~55 MB at 640×480); drop the pipeline to free them.
 pub struct Pipeline {
     bundle: Bundle,
     options: Options,
