@@ -50,8 +50,8 @@ pub struct ModelArgs {
     /// (faster, less memory; for comparisons)
     #[arg(long)]
     pub layers_in_graph: bool,
-    /// Leave the C allocator's policy alone (glibc keeps freed memory resident): frames ~4 %
-    /// faster, peak RSS ~40 MB higher at 640x480 (dv-tract/README.md, "Memory")
+    /// Leave the C allocator's policy alone (glibc keeps freed memory resident): peak RSS ~36 MB
+    /// higher at 640x480, frames within the noise (dv-tract/README.md, "Session 8")
     #[arg(long)]
     pub keep_heap: bool,
     /// Fail unless the model covers disparities up to this many pixels

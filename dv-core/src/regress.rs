@@ -16,13 +16,12 @@
 //! on any x86-64, NEON on aarch64; with `std` on x86-64 an AVX2 copy is chosen at run time,
 //! bit-identical). criterion `regress` at 640×480: 228 → 99 ms against the previous
 //! one-`exp`-per-term form, then 99 → 86 ms with AVX2 and → 68 ms with the segment peaks in one
-//! element-wise loop and the moments taken about 0, → 63 ms (65 on that day's machine) with
-//! every loop over whole vectors (`cargo bench -p dv-core --features std --bench kernels --
-//! regress`). One `exp` per level instead of two per segment (58 ms) does not work: a level can
-//! exceed the largest upsampled logit, so products of per-level factors overflow on steep
-//! costs. The strided reads of the `[L][h][w]` cost happen
-//! once per cell and output row (the vertical interpolation of a tile of cells), not once per
-//! pixel.
+//! element-wise loop and the moments taken about 0, → 63 ms (from 65 measured the same day)
+//! with every loop over whole vectors (`cargo bench -p dv-core --features std --bench kernels
+//! -- regress`). One `exp` per level instead of two per segment (58 ms) does not work: a level
+//! can exceed the largest upsampled logit, so products of per-level factors overflow on steep
+//! costs. The strided reads of the `[L][h][w]` cost happen once per cell and output row (the
+//! vertical interpolation of a tile of cells), not once per pixel.
 
 use crate::error::{check_len, Error};
 use crate::grid::{Grid, Pixels, DOWNSAMPLE};
@@ -147,10 +146,10 @@ fn geometric_run(e: f32, r: f32) -> [f32; 4] {
 /// const parameter, so the (large, inlined) row loop exists once in the binary.
 #[inline(always)]
 fn pixel<const L: usize>(c: &[f64], s: &mut Scratch<L>, with_u: bool) -> (f32, f32) {
+    // Every per-segment loop runs over all `L` slots (a whole number of vectors for L = 48):
+    // slot `n` reads the padding value `c[L]` and is overwritten afterwards with the clamped
+    // ends, which is cheaper than the scalar remainder a loop over `L − 1` slots would leave.
     let n = L - 1; // segments
-                   // Every per-segment loop runs over all `L` slots (a whole number of vectors for L = 48):
-                   // slot `n` reads the padding value `c[L]` and is overwritten afterwards with the clamped
-                   // ends, which is cheaper than the scalar remainder a loop over `L − 1` slots would leave.
     let c = &c[..L + 1];
     // Each segment's largest upsampled logit (its term nearest the larger end: `a + Δ/8`,
     // plus `3Δ/4` when rising), its ratio argument `−|Δ|/4` and direction in one pass; then
