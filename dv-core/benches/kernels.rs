@@ -6,7 +6,8 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use dv_core::ddim::{EpsCoef, StepCoef};
 use dv_core::volume::{build, Features, Recipe};
 use dv_core::{
-    filter, regress, twohot, Down, Grid, Head, Map, NoiseSource, Pcg32, Pointwise, Schedule, VolumeData, VolumeView,
+    filter, regress, twohot, Down, Grid, Head, Map, NoiseSource, Pcg32, Pixels, Pointwise, Schedule, VolumeData,
+    VolumeView,
 };
 use half::f16;
 use std::hint::black_box;
@@ -49,6 +50,12 @@ fn kernels(c: &mut Criterion) {
     let (mut d, mut u) = (vec![0.0; pixels], vec![0.0; pixels]);
     g.bench_function("regress", |b| {
         b.iter(|| regress::regress::<L>(black_box(&cost), grid, &mut d, &mut u).unwrap())
+    });
+    // Disparity alone (the base pass needs no uncertainty).
+    g.bench_function("regress_disparity_only", |b| {
+        b.iter(|| {
+            regress::regress_rows::<L>(black_box(&cost), grid, Pixels::All, 0..grid.height(), &mut d, None).unwrap()
+        })
     });
 
     // The reference aggregator's head: 8 channels, 3×3×3, one output channel.

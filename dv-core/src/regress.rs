@@ -6,22 +6,22 @@
 //!
 //! With the ×4 factor the upsampled logits along disparity are piecewise linear: `D = 0, 1`
 //! take `c₀`, `D = 4k+2 … 4k+5` lie between `c_k` and `c_{k+1}` at fractions
-//! `1/8, 3/8, 5/8, 7/8`, and `D = 4L−2, 4L−1` take `c_{L−1}`, so the largest upsampled logit
-//! is known from the `L` levels alone and is subtracted before any `exp`: no term overflows,
-//! and the largest is exactly 1, so the sum never vanishes.
+//! `1/8, 3/8, 5/8, 7/8`, and `D = 4L−2, 4L−1` take `c_{L−1}`. Relative to the largest level
+//! no upsampled logit is positive, so no term overflows; when the largest term is lost to
+//! underflow (levels ~180 logits apart) the pixel is redone relative to the largest
+//! upsampled logit itself, whose term is exactly 1.
 //!
-//! Speed: each segment's four exponentials are a geometric run, so a pixel costs `2L` `exp`s,
-//! not `4L` (see `pixel`); every per-pixel loop is branch-free over contiguous arrays with
+//! Speed: every weight is a product of eighth powers of one `exp` per level (see `pixel`), so
+//! a pixel costs `L` `exp`s, not `4L`; every per-pixel loop runs over contiguous arrays with
 //! four-lane partial sums and maxima, so it vectorises with whatever SIMD the target has (SSE2
 //! on any x86-64, NEON on aarch64; with `std` on x86-64 an AVX2 copy is chosen at run time,
-//! bit-identical). criterion `regress` at 640×480: 228 → 99 ms against the previous
-//! one-`exp`-per-term form, then 99 → 86 ms with AVX2 and → 68 ms with the segment peaks in one
-//! element-wise loop and the moments taken about 0, → 63 ms (from 65 measured the same day)
-//! with every loop over whole vectors (`cargo bench -p dv-core --features std --bench kernels
-//! -- regress`). One `exp` per level instead of two per segment (58 ms) does not work: a level
-//! can exceed the largest upsampled logit, so products of per-level factors overflow on steep
-//! costs. The strided reads of the `[L][h][w]` cost happen once per cell and output row (the
-//! vertical interpolation of a tile of cells), not once per pixel.
+//! bit-identical). criterion `regress` at 640×480 (`cargo bench -p dv-core --features std
+//! --bench kernels -- regress`): 228 ms for one `exp` per term, 99 ms for a geometric run of
+//! two `exp`s per segment, 86 ms with AVX2, 61 ms with the segment peaks in one loop and every
+//! loop over whole vectors, 51 ms with one `exp` per level and the uncertainty's whole
+//! segments as `d·Σ mass − Σ first` (37 ms without the uncertainty). The strided reads of the
+//! `[L][h][w]` cost happen once per cell and output row (the vertical interpolation of a tile
+//! of cells), not once per pixel.
 
 use crate::error::{check_len, Error};
 use crate::grid::{Grid, Pixels, DOWNSAMPLE};
@@ -44,43 +44,54 @@ fn taps(i: usize, n: usize) -> (usize, usize, f32) {
     }
 }
 
-/// `e^x` for `x ≤ 0` in f32: `x = n·ln2 + r` with `|r| ≤ ln2/2`, a degree-6 Taylor polynomial
-/// for `e^r` (relative error < 2e-7 there), and `2^n` put into the exponent bits. Branch-free
-/// (rounding by the 1.5·2²³ trick, underflow by a select) so a loop of them vectorises.
-/// Arguments below −87 give 0, as `expf` underflows there too.
+/// Arguments below this give `e^x = 0`, as `expf` underflows there too.
+const EXP_MIN: f32 = -87.0;
+
+/// `e^x` for `x ≤ 0` in f32: `x = n·ln2 + r` with `|r| ≤ ln2/2` ([`exp_reduced`] does the
+/// rest). Branch-free (rounding by the 1.5·2²³ trick, underflow by a select) so a loop of
+/// them vectorises. Arguments below [`EXP_MIN`] give 0.
 #[inline(always)]
 fn exp_nonpositive(x: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0; // 1.5·2²³: adding it rounds |v| < 2²² to an integer
-    let xc = x.max(-87.0);
+    let xc = x.max(EXP_MIN);
     let n = (xc * core::f32::consts::LOG2_E + ROUND) - ROUND;
     // Two-part ln 2 (Cody–Waite) keeps r exact enough at large |n|.
     let r = (xc - n * 0.693_145_75) - n * 1.428_606_8e-6;
-    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    // n ∈ [−126, 0] here, so n + 127 is a normal exponent. It is read off the mantissa of
-    // n + 127 + 2²³ (an integer there) and shifted into the exponent field: integer ops only,
-    // where `as i32` would be a saturating scalar conversion that stops the loop vectorising.
-    let bits = (n + (127.0 + 8_388_608.0)).to_bits() << 23;
-    let v = p * f32::from_bits(bits);
-    if x < -87.0 {
+    let v = exp_reduced(r, n);
+    if x < EXP_MIN {
         0.0
     } else {
         v
     }
 }
 
-/// Per-pixel scratch, structure-of-arrays over the `L − 1` segments between adjacent levels
-/// (slot `L − 1` of `args` holds the two clamped ends instead).
+/// `e^r·2^n` for `|r| ≤ ln2/2` and an integer `n ∈ [−126, 127]`: a degree-7 Taylor polynomial
+/// (truncation < 6e-9 relative, so the f32 rounding dominates) and `2^n` put into the exponent
+/// bits.
+#[inline(always)]
+fn exp_reduced(r: f32, n: f32) -> f32 {
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    // n + 127 is a normal exponent. It is read off the mantissa of n + 127 + 2²³ (an integer
+    // there) and shifted into the exponent field: integer ops only, where `as i32` would be a
+    // saturating scalar conversion that stops the loop vectorising.
+    let bits = (n + (127.0 + 8_388_608.0)).to_bits() << 23;
+    p * f32::from_bits(bits)
+}
+
+/// Per-pixel scratch, structure-of-arrays over levels and segments.
 struct Scratch<const L: usize> {
-    /// `[0]`: each segment's largest exponent argument, `[1]`: `−|Δ|/4`; then their `exp`s.
-    args: [[f32; L]; 2],
-    /// 1 where the segment rises (`Δ ≥ 0`, largest term last), else 0.
-    up: [f32; L],
-    /// Segment mass `Σ_j w_j` and local first moment `Σ_j j·w_j` (f32 terms, kept in f64
-    /// for the sums).
+    /// Rows `g¹, g³, g⁵, g⁷` of `g_k = e^{(c_k − c_max)/8}` per level, then a zero row, so
+    /// that segment `L − 1` may read level `L` (its result is discarded).
+    pow: [[f32; L]; 5],
+    /// `terms[j][k]`: the weight of `D = 4k + 2 + j` (segment `k`, term `j`) up to a common
+    /// factor.
+    terms: [[f32; L]; 4],
+    /// Segment mass `Σ_j w_j` and first moment `Σ_j (4k + 2 + j)·w_j` (f32 terms summed in f64).
     mass: [f64; L],
-    moment: [f64; L],
-    /// Each segment's largest upsampled logit (slot `L − 1`: the larger clamped end).
-    peak: [f64; L],
+    first: [f64; L],
     /// Position of each segment's first term, `4k + 2`.
     start: [f64; L],
 }
@@ -92,18 +103,64 @@ impl<const L: usize> Scratch<L> {
             *v = (4 * k + 2) as f64;
         }
         Scratch {
-            args: [[0.0; L]; 2],
-            up: [0.0; L],
+            pow: [[0.0; L]; 5],
+            terms: [[0.0; L]; 4],
             mass: [0.0; L],
-            moment: [0.0; L],
-            peak: [0.0; L],
+            first: [0.0; L],
             start,
         }
+    }
+
+    /// Mass and first moment of each segment from `terms`; slot `L − 1` (no segment) is 0.
+    #[inline(always)]
+    fn moments(&mut self) {
+        for k in 0..L {
+            let [t0, t1, t2, t3] = [0, 1, 2, 3].map(|j| self.terms[j][k]);
+            let mass = (t0 + t1) + (t2 + t3);
+            let moment = t1 + 2.0 * t2 + 3.0 * t3;
+            self.mass[k] = mass as f64;
+            self.first[k] = self.mass[k] * self.start[k] + moment as f64;
+        }
+        (self.mass[L - 1], self.first[L - 1]) = (0.0, 0.0);
+    }
+
+    /// The exact fallback of [`pixel`] for costs so steep that terms relative to the largest
+    /// level underflow: every term's own `exp`, relative to the largest upsampled logit `m`
+    /// (the largest term is exactly 1). Returns the end weights (`D = 0, 1` and `D = 4L − 2,
+    /// 4L − 1`).
+    #[cold]
+    fn exact_terms(&mut self, c: &[f64]) -> (f64, f64) {
+        let n = L - 1;
+        // Segment `k`'s logits are `a + (2j + 1)/8·Δ`: its largest is the term nearest the
+        // larger end.
+        let mut m = if c[n] > c[0] { c[n] } else { c[0] };
+        for k in 0..n {
+            let (a, b) = (c[k], c[k + 1]);
+            let top = if b > a {
+                b - 0.125 * (b - a)
+            } else {
+                a + 0.125 * (b - a)
+            };
+            m = if top > m { top } else { m };
+        }
+        for k in 0..n {
+            let delta = c[k + 1] - c[k];
+            for j in 0..4 {
+                let z = c[k] + (2 * j + 1) as f64 * 0.125 * delta;
+                self.terms[j][k] = exp_nonpositive((z - m) as f32);
+            }
+        }
+        self.moments();
+        (
+            exp_nonpositive((c[0] - m) as f32) as f64,
+            exp_nonpositive((c[n] - m) as f32) as f64,
+        )
     }
 }
 
 /// `f(0) ⊕ … ⊕ f(n−1)` folded in four lanes from `init` (independent chains, so it
-/// pipelines and vectorises; one running value would be one long dependency chain).
+/// pipelines and vectorises; one running value would be one long dependency chain). The lanes
+/// are combined `(0 ⊕ 2) ⊕ (1 ⊕ 3)`, which LLVM's SLP pass pairs into vector halves.
 #[inline(always)]
 fn fold4(n: usize, init: f64, mut f: impl FnMut(usize) -> f64, op: impl Fn(f64, f64) -> f64) -> f64 {
     let mut acc = [init; 4];
@@ -120,99 +177,117 @@ fn fold4(n: usize, init: f64, mut f: impl FnMut(usize) -> f64, op: impl Fn(f64, 
     op(op(acc[0], acc[2]), op(acc[1], acc[3]))
 }
 
+/// Sum of `f(k)` over `k < n` in eight f64 lanes (two vectors: half the dependency chain).
+#[inline(always)]
+fn sum8(n: usize, mut f: impl FnMut(usize) -> f64) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let mut k = 0;
+    while k + 8 <= n {
+        for (i, a) in acc.iter_mut().enumerate() {
+            *a += f(k + i);
+        }
+        k += 8;
+    }
+    for (i, kk) in (k..n).enumerate() {
+        acc[i] += f(kk);
+    }
+    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+}
+
 /// Sum of `f(k)` over `k < n` in four f64 lanes.
 #[inline(always)]
 fn sum4(n: usize, f: impl FnMut(usize) -> f64) -> f64 {
     fold4(n, 0.0, f, |a, b| a + b)
 }
 
-/// A segment's four exponentials by distance from its largest: `E·R^i`, `i = 0..4`.
-#[inline(always)]
-fn geometric_run(e: f32, r: f32) -> [f32; 4] {
-    let t1 = e * r;
-    let t2 = t1 * r;
-    [e, t1, t2, t2 * r]
-}
+/// Below this total (relative to the largest level, whose own `e^0 = 1` may not be an
+/// upsampled logit) the fast terms may have lost precision to underflow, and [`pixel`] takes
+/// the exact form. A total of `1e-10 ≈ e^{−23}` keeps every term that matters (within
+/// `e^{−30}` of the total) a normal f32; it needs the largest level's neighbours more than
+/// ~180 logits below it, far from any trained cost.
+const FAST_TOTAL_MIN: f64 = 1e-10;
 
-/// Disparity and uncertainty of one pixel from its `L` interpolated logits.
+/// Disparity and uncertainty of one pixel from its `L` interpolated logits `c`.
 ///
-/// Segment `k` holds the upsampled logits `a + (2j+1)/8·Δ` (`j = 0..4`, at `D = 4k + 2 + j`),
-/// so its exponentials are a geometric run: the largest `E` times `R^i` with `R = e^{−|Δ|/4}`,
-/// `i` the distance from the largest term. That takes two `exp`s per segment, not four, and the
-/// segment's mass and moment follow in closed form. The uncertainty `Σ w·|D − d|` is
-/// `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is zero): whole segments below `d` in
-/// closed form, one straddling segment term by term.
+/// Segment `k` holds the upsampled logits `(1 − f)·c_k + f·c_{k+1}` at `f = (2j+1)/8`
+/// (`j = 0..4`, `D = 4k + 2 + j`), so relative to the largest level `c_max` each weight is a
+/// product of eighth powers, `g_k^{7−2j}·g_{k+1}^{2j+1}` with `g_k = e^{(c_k − c_max)/8} ≤ 1`:
+/// one `exp` per level, not one per term, and no term exceeds 1. When that loses the largest
+/// term to underflow (see [`FAST_TOTAL_MIN`]) the pixel is redone term by term.
+/// The uncertainty `Σ w·|D − d|` is `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is
+/// zero): whole segments below `d` as `d·Σ mass − Σ first`, one straddling segment term by term.
 /// Without `with_u` the uncertainty is skipped (returned as 0); a run-time flag, not a
 /// const parameter, so the (large, inlined) row loop exists once in the binary.
 #[inline(always)]
 fn pixel<const L: usize>(c: &[f64], s: &mut Scratch<L>, with_u: bool) -> (f32, f32) {
-    // Every per-segment loop runs over all `L` slots (a whole number of vectors for L = 48):
-    // slot `n` reads the padding value `c[L]` and is overwritten afterwards with the clamped
-    // ends, which is cheaper than the scalar remainder a loop over `L − 1` slots would leave.
     let n = L - 1; // segments
-    let c = &c[..L + 1];
-    // Each segment's largest upsampled logit (its term nearest the larger end: `a + Δ/8`,
-    // plus `3Δ/4` when rising), its ratio argument `−|Δ|/4` and direction in one pass; then
-    // the overall largest, with the clamped ends (slot `n`).
+    let c = &c[..L];
+    let c_max = fold4(L, f64::NEG_INFINITY, |k| c[k], |a, b| if b > a { b } else { a });
+    // `g_k`'s argument `x = (c_k − c_max)/8 ≤ 0` is formed and reduced to `x = n·ln2 + r` in
+    // f64, so `r` is exact to f32 rounding however large `|x|`: next to a sharp peak the
+    // largest term is `g_peak⁷·g_k` with `x` far below 0, and an f32 `x` would carry an
+    // absolute error of ~2e-6 there (two near-equal modes far apart move the disparity ~30 px
+    // per unit of logit difference). Then the f32 polynomial on whole f32 vectors.
+    const ROUND: f64 = 6_755_399_441_055_744.0; // 1.5·2⁵²: adding it rounds to an integer
+    let pow = s.pow.as_flattened_mut();
+    let (rs, ns) = pow[..2 * L].split_at_mut(L);
+    for ((r, n), &c) in rs.iter_mut().zip(ns.iter_mut()).zip(c) {
+        let x = (0.125 * (c - c_max)).max(EXP_MIN as f64);
+        let nf = (x * core::f64::consts::LOG2_E + ROUND) - ROUND;
+        (*r, *n) = ((x - nf * core::f64::consts::LN_2) as f32, nf as f32);
+    }
+    for (r, &n) in rs.iter_mut().zip(ns.iter()) {
+        // x = EXP_MIN (clamped) stands for anything below: its 2^n·e^r ≈ 1.6e-38 ≪ any term
+        // that matters, so no select is needed.
+        *r = exp_reduced(*r, n);
+    }
     for k in 0..L {
-        let (a, b) = (c[k], c[k + 1]);
-        let delta = b - a;
-        let rise = 0.75 * delta;
-        s.peak[k] = a + 0.125 * delta + if rise > 0.0 { rise } else { 0.0 };
-        s.args[1][k] = (-0.25 * delta.abs()) as f32;
-        s.up[k] = if delta >= 0.0 { 1.0 } else { 0.0 };
+        let g = pow[k];
+        let g2 = g * g;
+        let g3 = g2 * g;
+        let g5 = g3 * g2;
+        (pow[L + k], pow[2 * L + k], pow[3 * L + k]) = (g3, g5, g5 * g2);
     }
-    s.peak[n] = if c[L - 1] > c[0] { c[L - 1] } else { c[0] };
-    let m = fold4(L, f64::NEG_INFINITY, |k| s.peak[k], |a, b| if b > a { b } else { a });
-    // Arguments relative to the max, formed in f64, are ≤ 0 (exactly 0 at the max, so the
-    // largest term is exactly 1 and the sum never vanishes): each f32 `exp` is accurate to an
-    // ulp or two. All arguments first, then one contiguous `exp` loop.
-    for k in 0..L {
-        s.args[0][k] = (s.peak[k] - m) as f32;
+    let (p1, p3, p5, p7) = (&pow[..=L], &pow[L..=2 * L], &pow[2 * L..=3 * L], &pow[3 * L..=4 * L]);
+    // One zipped loop per term: indexed `k`/`k + 1` reads become a scalar recurrence.
+    for (t, (lo, hi)) in s.terms.iter_mut().zip([(p7, p1), (p5, p3), (p3, p5), (p1, p7)]) {
+        for ((t, &a), &b) in t.iter_mut().zip(&lo[..L]).zip(&hi[1..]) {
+            *t = a * b;
+        }
     }
-    s.args[0][n] = (c[0] - m) as f32; // D = 0, 1
-    s.args[1][n] = (c[L - 1] - m) as f32; // D = 4L − 2, 4L − 1
-    for v in s.args.as_flattened_mut() {
-        *v = exp_nonpositive(*v);
-    }
-    let (e_first, e_last) = (s.args[0][n] as f64, s.args[1][n] as f64);
-    for k in 0..L {
-        let [t0, t1, t2, t3] = geometric_run(s.args[0][k], s.args[1][k]);
-        let mass = (t0 + t1) + (t2 + t3);
-        // Σ i·t_i, i = distance from the largest. Falling: the largest is at j = 0, so
-        // Σ j·w_j = by_distance; rising: 3·mass − that.
-        let by_distance = t1 + 2.0 * t2 + 3.0 * t3;
-        s.mass[k] = mass as f64;
-        s.moment[k] = (by_distance + s.up[k] * (3.0 * mass - 2.0 * by_distance)) as f64;
-    }
-    // Slot `n` holds the ends, counted on their own below.
-    (s.mass[n], s.moment[n]) = (0.0, 0.0);
+    let mut ends = ((p7[0] * p1[0]) as f64, (p7[n] * p1[n]) as f64);
+    s.moments();
 
-    // f64 sums of f32 terms: the first moment about 0 loses nothing that matters (~1e-14 px).
     let last = (4 * L - 2) as f64;
-    let total = 2.0 * (e_first + e_last) + sum4(L, |k| s.mass[k]);
-    let first = e_first + e_last * (2.0 * last + 1.0) + sum4(L, |k| s.mass[k] * s.start[k] + s.moment[k]);
+    let sums = |s: &Scratch<L>, (e_first, e_last): (f64, f64)| {
+        let total = 2.0 * (e_first + e_last) + sum4(L, |k| s.mass[k]);
+        let first = e_first + e_last * (2.0 * last + 1.0) + sum4(L, |k| s.first[k]);
+        (total, first)
+    };
+    let (mut total, mut first) = sums(s, ends);
+    if total < FAST_TOTAL_MIN {
+        ends = s.exact_terms(c);
+        (total, first) = sums(s, ends);
+    }
     let d = first / total;
     if !with_u {
         return (d as f32, 0.0);
     }
 
-    // Σ_{D<d} w·(d − D): the ends, whole segments (last term at start + 3 ≤ d), then the one
-    // segment with start < d < start + 3.
+    // Σ_{D<d} w·(d − D): the ends, the `whole` segments whose last term `4k + 5 ≤ d`, then
+    // the next one, which straddles `d`.
+    let (e_first, e_last) = ends;
     let below = |p: f64| (d - p).max(0.0);
     let mut half = e_first * (below(0.0) + below(1.0)) + e_last * (below(last) + below(last + 1.0));
-    half += sum4(L, |k| {
-        let whole = if s.start[k] + 3.0 <= d { 1.0 } else { 0.0 };
-        whole * (s.mass[k] * (d - s.start[k]) - s.moment[k])
-    });
-    let k = if d > 2.0 { ((d - 2.0) / 4.0) as usize } else { n }; // truncation = floor here
-    if k < n && d < s.start[k] + 3.0 {
-        let t = geometric_run(s.args[0][k], s.args[1][k]);
-        for j in 0..4 {
-            let w = if s.up[k] > 0.0 { t[3 - j] } else { t[j] };
-            half += w as f64 * below(s.start[k] + j as f64);
-        }
-    }
+    // `whole` = #{k : 4k + 5 ≤ d} = ⌊(d − 1)/4⌋ (the cast saturates d < 1 to 0). Branch-free
+    // from here: a per-pixel branch on `d` mispredicts.
+    let whole = (((d - 1.0) * 0.25) as usize).min(n);
+    let span = whole.next_multiple_of(8).min(L);
+    half += sum8(span, |k| if k < whole { d * s.mass[k] - s.first[k] } else { 0.0 });
+    // The straddling segment is the next one, if there is one (its terms past `d` add 0).
+    let k = whole.min(n - 1);
+    let on = if whole < n { 1.0 } else { 0.0 };
+    half += on * sum4(4, |j| s.terms[j][k] as f64 * below(s.start[k] + j as f64));
     (d as f32, (2.0 * half / total) as f32)
 }
 
@@ -301,8 +376,7 @@ fn rows<const L: usize>(job: Job<'_>) {
     let (h, w, cols) = (grid.h(), grid.w(), pixels.cols(grid));
     // The column is interpolated in f64: with two near-equal modes far apart the disparity
     // moves ~30 px per unit of logit difference, so f32 interpolation error would show.
-    // The column and one padding slot (`pixel` reads `L + 1` values).
-    let mut col = [[0.0f64; L]; 2];
+    let mut col = [0.0f64; L];
     let mut scratch = Scratch::<L>::new();
     // `rows[i]` = the vertical interpolation of cell `x_start + i` for this output row.
     let mut rows = [[0.0f64; L]; TILE];
@@ -325,10 +399,10 @@ fn rows<const L: usize>(job: Job<'_>) {
                 }
             }
             let (a, b, fx) = (&rows[x0 - x_start], &rows[x1 - x_start], fx as f64);
-            for ((v, &p), &q) in col[0].iter_mut().zip(a).zip(b) {
+            for ((v, &p), &q) in col.iter_mut().zip(a).zip(b) {
                 *v = p + fx * (q - p);
             }
-            let (d, u) = pixel::<L>(col.as_flattened(), &mut scratch, with_u);
+            let (d, u) = pixel::<L>(&col, &mut scratch, with_u);
             disparity[row * cols + c] = d;
             if with_u {
                 uncertainty[row * cols + c] = u;

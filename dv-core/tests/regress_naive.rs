@@ -76,11 +76,53 @@ proptest! {
         check(&cost, h, w)?;
     }
 
+    /// Two near-equal modes far apart on a random background: the disparity moves ~30 px per
+    /// unit of logit difference between the modes, the hardest case for the rounding of the
+    /// per-level exponentials (the modes' weights are products with their neighbours').
+    #[test]
+    fn matches_naive_on_bimodal_costs(
+        a in 0usize..12, b in 30usize..L, gap in -0.3f32..0.3,
+        scale in prop::sample::select(vec![1.0f32, 30.0, 120.0, 250.0]),
+        seed in any::<u64>(),
+    ) {
+        let (h, w) = (2, 3);
+        let mut rng = dv_core::Pcg32::new(seed);
+        let mut cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
+        for c in 0..h * w {
+            cost[a * h * w + c] = scale + 1.0;
+            cost[b * h * w + c] = scale + 1.0 + gap;
+        }
+        check(&cost, h, w)?;
+    }
+
     /// Sharp single peaks (the trained network's usual output) at random bins.
     #[test]
     fn matches_naive_on_peaked_costs(peak in 0usize..L, height in 1.0f32..400.0) {
         let cost: Vec<f32> = (0..L * 2 * 2).map(|i| if i / 4 == peak { height } else { 0.0 }).collect();
         check(&cost, 2, 2)?;
+    }
+}
+
+/// Single peaks of 150–1000 logits over a sloping floor (so the two sides of a peak weigh
+/// differently): past ~184 logits the fast form's largest term underflows and the exact
+/// per-term form takes over; both sides must match.
+#[test]
+fn steep_peaks_on_both_sides_of_the_exact_fallback() {
+    let (h, w) = (2, 2);
+    for height in [150.0f32, 176.0, 184.0, 192.0, 260.0, 700.0, 1000.0] {
+        for peak in [0, 1, 23, 46, 47] {
+            let level = |i: usize| i / (h * w);
+            let cost: Vec<f32> = (0..L * h * w)
+                .map(|i| {
+                    if level(i) == peak {
+                        height
+                    } else {
+                        -0.5 * level(i) as f32
+                    }
+                })
+                .collect();
+            check(&cost, h, w).unwrap_or_else(|e| panic!("height {height}, peak {peak}: {e}"));
+        }
     }
 }
 
