@@ -6,10 +6,10 @@
 //!
 //! With the ×4 factor the upsampled logits along disparity are piecewise linear: `D = 0, 1`
 //! take `c₀`, `D = 4k+2 … 4k+5` lie between `c_k` and `c_{k+1}` at fractions
-//! `1/8, 3/8, 5/8, 7/8`, and `D = 4L−2, 4L−1` take `c_{L−1}`. Relative to the largest level
-//! no upsampled logit is positive, so no term overflows; when the largest term is lost to
-//! underflow (levels ~180 logits apart) the pixel is redone relative to the largest
-//! upsampled logit itself, whose term is exactly 1.
+//! `1/8, 3/8, 5/8, 7/8`, and `D = 4L−2, 4L−1` take `c_{L−1}`. Relative to a bound on the
+//! levels (the larger of the two neighbouring cells' maxima) no upsampled logit is positive,
+//! so no term overflows; when the largest term is lost to underflow (levels ~180 logits apart)
+//! the pixel is redone relative to the largest upsampled logit itself, whose term is exactly 1.
 //!
 //! Speed: every weight is a product of eighth powers of one `exp` per level (see `pixel`), so
 //! a pixel costs `L` `exp`s, not `4L`; every per-pixel loop runs over contiguous arrays with
@@ -19,7 +19,8 @@
 //! --bench kernels -- regress`): 228 ms for one `exp` per term, 99 ms for a geometric run of
 //! two `exp`s per segment, 86 ms with AVX2, 61 ms with the segment peaks in one loop and every
 //! loop over whole vectors, 51 ms with one `exp` per level and the uncertainty's whole
-//! segments as `d·Σ mass − Σ first` (37 ms without the uncertainty). The strided reads of the
+//! segments as `d·Σ mass − Σ first`, 45 ms with the bound taken per cell, not per pixel
+//! (34 ms without the uncertainty). The strided reads of the
 //! `[L][h][w]` cost happen once per cell and output row (the vertical interpolation of a tile
 //! of cells), not once per pixel.
 
@@ -83,7 +84,7 @@ fn exp_reduced(r: f32, n: f32) -> f32 {
 
 /// Per-pixel scratch, structure-of-arrays over levels and segments.
 struct Scratch<const L: usize> {
-    /// Rows `g¹, g³, g⁵, g⁷` of `g_k = e^{(c_k − c_max)/8}` per level, then a zero row, so
+    /// Rows `g¹, g³, g⁵, g⁷` of `g_k = e^{(c_k − c_max)/8}` per level (`c_max` ≥ every level), then a zero row, so
     /// that segment `L − 1` may read level `L` (its result is discarded).
     pow: [[f32; L]; 5],
     /// `terms[j][k]`: the weight of `D = 4k + 2 + j` (segment `k`, term `j`) up to a common
@@ -200,18 +201,20 @@ fn sum4(n: usize, f: impl FnMut(usize) -> f64) -> f64 {
     fold4(n, 0.0, f, |a, b| a + b)
 }
 
-/// Below this total (relative to the largest level, whose own `e^0 = 1` may not be an
-/// upsampled logit) the fast terms may have lost precision to underflow, and [`pixel`] takes
-/// the exact form. A total of `1e-10 ≈ e^{−23}` keeps every term that matters (within
-/// `e^{−30}` of the total) a normal f32; it needs the largest level's neighbours more than
-/// ~180 logits below it, far from any trained cost.
+/// Below this total (relative to the reference `c_max` ≥ every level, whose `e^0 = 1` need
+/// not be an upsampled logit) the fast terms may have lost precision to underflow, and
+/// [`pixel`] takes the exact form. A total of `1e-10 ≈ e^{−23}` keeps every term that matters
+/// (within `e^{−30}` of the total) a normal f32. It takes the largest level's neighbours
+/// ~180 logits below it, or a reference ~23 logits above the pixel's largest upsampled logit
+/// (the reference is the larger of two neighbouring cells' maxima), both far from trained costs.
 const FAST_TOTAL_MIN: f64 = 1e-10;
 
-/// Disparity and uncertainty of one pixel from its `L` interpolated logits `c`.
+/// Disparity and uncertainty of one pixel from its `L` interpolated logits `c`, given a bound
+/// `c_max` ≥ every `c_k` (to an ulp) that is near the largest.
 ///
 /// Segment `k` holds the upsampled logits `(1 − f)·c_k + f·c_{k+1}` at `f = (2j+1)/8`
-/// (`j = 0..4`, `D = 4k + 2 + j`), so relative to the largest level `c_max` each weight is a
-/// product of eighth powers, `g_k^{7−2j}·g_{k+1}^{2j+1}` with `g_k = e^{(c_k − c_max)/8} ≤ 1`:
+/// (`j = 0..4`, `D = 4k + 2 + j`), so relative to `c_max` each weight is a product of eighth
+/// powers, `g_k^{7−2j}·g_{k+1}^{2j+1}` with `g_k = e^{(c_k − c_max)/8} ≤ 1`:
 /// one `exp` per level, not one per term, and no term exceeds 1. When that loses the largest
 /// term to underflow (see [`FAST_TOTAL_MIN`]) the pixel is redone term by term.
 /// The uncertainty `Σ w·|D − d|` is `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is
@@ -219,11 +222,10 @@ const FAST_TOTAL_MIN: f64 = 1e-10;
 /// Without `with_u` the uncertainty is skipped (returned as 0); a run-time flag, not a
 /// const parameter, so the (large, inlined) row loop exists once in the binary.
 #[inline(always)]
-fn pixel<const L: usize>(c: &[f64], s: &mut Scratch<L>, with_u: bool) -> (f32, f32) {
+fn pixel<const L: usize>(c: &[f64], c_max: f64, s: &mut Scratch<L>, with_u: bool) -> (f32, f32) {
     let n = L - 1; // segments
     let c = &c[..L];
-    let c_max = fold4(L, f64::NEG_INFINITY, |k| c[k], |a, b| if b > a { b } else { a });
-    // `g_k`'s argument `x = (c_k − c_max)/8 ≤ 0` is formed and reduced to `x = n·ln2 + r` in
+    // `g_k`'s argument `x = (c_k − c_max)/8 ≤ 0` (to an ulp) is formed and reduced to `x = n·ln2 + r` in
     // f64, so `r` is exact to f32 rounding however large `|x|`: next to a sharp peak the
     // largest term is `g_peak⁷·g_k` with `x` far below 0, and an f32 `x` would carry an
     // absolute error of ~2e-6 there (two near-equal modes far apart move the disparity ~30 px
@@ -380,6 +382,9 @@ fn rows<const L: usize>(job: Job<'_>) {
     let mut scratch = Scratch::<L>::new();
     // `rows[i]` = the vertical interpolation of cell `x_start + i` for this output row.
     let mut rows = [[0.0f64; L]; TILE];
+    // `top[i]`: the largest level of `rows[i]`; a pixel's levels, convex combinations of two
+    // rows, lie below the larger of their two (to an ulp).
+    let mut top = [0.0f64; TILE];
     for (row, r) in out_rows.enumerate() {
         let (y0, y1, fy) = taps(pixels.full(r), h);
         let fy = fy as f64;
@@ -389,20 +394,22 @@ fn rows<const L: usize>(job: Job<'_>) {
             if x_start == usize::MAX || x1 >= x_start + TILE {
                 // Refill from x0: every later pixel's taps are ≥ x0.
                 x_start = x0;
-                for (i, r) in rows.iter_mut().enumerate().take(w - x0) {
+                for (i, (r, m)) in rows.iter_mut().zip(&mut top).enumerate().take(w - x0) {
                     let x = x0 + i;
                     for (l, v) in r.iter_mut().enumerate() {
                         let p = &cost[l * cells..];
-                        let (top, bot) = (p[y0 * w + x] as f64, p[y1 * w + x] as f64);
-                        *v = top + fy * (bot - top);
+                        let (up, down) = (p[y0 * w + x] as f64, p[y1 * w + x] as f64);
+                        *v = up + fy * (down - up);
                     }
+                    *m = fold4(L, f64::NEG_INFINITY, |k| r[k], |a, b| if b > a { b } else { a });
                 }
             }
             let (a, b, fx) = (&rows[x0 - x_start], &rows[x1 - x_start], fx as f64);
             for ((v, &p), &q) in col.iter_mut().zip(a).zip(b) {
                 *v = p + fx * (q - p);
             }
-            let (d, u) = pixel::<L>(&col, &mut scratch, with_u);
+            let (ta, tb) = (top[x0 - x_start], top[x1 - x_start]);
+            let (d, u) = pixel::<L>(&col, if tb > ta { tb } else { ta }, &mut scratch, with_u);
             disparity[row * cols + c] = d;
             if with_u {
                 uncertainty[row * cols + c] = u;
