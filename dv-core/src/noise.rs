@@ -151,6 +151,34 @@ fn sqrt_nonnegative(x: f32) -> f32 {
     x * y
 }
 
+/// Uniform pairs and the normals they become (`out.len()` is `2·u1.len()`, or one less: the
+/// last pair then keeps its first value).
+struct Pairs<'a> {
+    u1: &'a [f32],
+    u2: &'a [f32],
+    out: &'a mut [f32],
+}
+
+crate::simd::avx2_dispatch!(
+    /// [`transform`] for the best instruction set the CPU has (bit-identical either way).
+    fn transform_any(pairs: Pairs<'_>) => transform
+);
+
+/// Box–Muller over a batch of pairs (inlined into its caller, so vectorised for its target).
+#[inline(always)]
+fn transform(pairs: Pairs<'_>) {
+    let Pairs { u1, u2, out } = pairs;
+    let mut z = out.chunks_exact_mut(2);
+    for ((p, &a), &b) in (&mut z).zip(u1).zip(u2) {
+        let (g0, g1) = box_muller(a, b);
+        p[0] = g0;
+        p[1] = g1;
+    }
+    if let ([last], (Some(&a), Some(&b))) = (z.into_remainder(), (u1.last(), u2.last())) {
+        *last = box_muller(a, b).0;
+    }
+}
+
 /// Pairs transformed per batch in [`Pcg32::fill_gaussian`] (two stack arrays of uniforms).
 const BATCH: usize = 128;
 
@@ -167,15 +195,11 @@ impl NoiseSource for Pcg32 {
                 *a = 1.0 - unit(ab[0]);
                 *b = unit(ab[1]);
             }
-            let mut z = chunk.chunks_exact_mut(2);
-            for ((p, &a), &b) in (&mut z).zip(&u1).zip(&u2) {
-                let (g0, g1) = box_muller(a, b);
-                p[0] = g0;
-                p[1] = g1;
-            }
-            if let [last] = z.into_remainder() {
-                *last = box_muller(u1[pairs - 1], u2[pairs - 1]).0;
-            }
+            transform_any(Pairs {
+                u1: &u1[..pairs],
+                u2: &u2[..pairs],
+                out: chunk,
+            });
         }
         Ok(())
     }

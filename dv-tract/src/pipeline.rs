@@ -526,15 +526,22 @@ impl Pipeline {
     /// Pads (edge replication, bottom and right) and normalises to planar `[3][ph][pw]`.
     fn prepare(&self, im: &Image<'_>, pw: usize, ph: usize) -> Vec<f32> {
         let n = &self.bundle.manifest().normalisation;
+        // `(v/255 − mean)/std` for each of the 256 byte values, looked up: the same bits as
+        // computing it per pixel, without two divisions per value.
+        let lut: [[f32; 256]; 3] =
+            std::array::from_fn(|c| std::array::from_fn(|v| (v as f32 / 255.0 - n.mean[c]) / n.std[c]));
         let mut out = vec![0.0f32; 3 * pw * ph];
+        let width = im.width;
         for y in 0..ph {
-            let sy = y.min(im.height - 1);
-            for x in 0..pw {
-                let sx = x.min(im.width - 1);
-                let p = &im.rgb[(sy * im.width + sx) * 3..][..3];
-                for c in 0..3 {
-                    out[(c * ph + y) * pw + x] = (p[c] as f32 / 255.0 - n.mean[c]) / n.std[c];
+            // Padding repeats the last row and column.
+            let src = &im.rgb[y.min(im.height - 1) * width * 3..][..width * 3];
+            for (c, lut) in lut.iter().enumerate() {
+                let dst = &mut out[(c * ph + y) * pw..][..pw];
+                for (d, p) in dst.iter_mut().zip(src.chunks_exact(3)) {
+                    *d = lut[p[c] as usize];
                 }
+                let edge = dst[width - 1];
+                dst[width..].fill(edge);
             }
         }
         out
