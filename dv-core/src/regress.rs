@@ -394,13 +394,27 @@ fn rows<const L: usize>(job: Job<'_>) {
             if x_start == usize::MAX || x1 >= x_start + TILE {
                 // Refill from x0: every later pixel's taps are ≥ x0.
                 x_start = x0;
-                for (i, (r, m)) in rows.iter_mut().zip(&mut top).enumerate().take(w - x0) {
-                    let x = x0 + i;
-                    for (l, v) in r.iter_mut().enumerate() {
-                        let p = &cost[l * cells..];
-                        let (up, down) = (p[y0 * w + x] as f64, p[y1 * w + x] as f64);
-                        *v = up + fy * (down - up);
+                let n = TILE.min(w - x0);
+                let (up, down) = (y0 * w + x0, y1 * w + x0);
+                for l in 0..L {
+                    // A level's cells are contiguous: interpolate them as one vector, then
+                    // scatter into the per-cell columns.
+                    let p = &cost[l * cells..];
+                    let mut v = [0.0f64; TILE];
+                    if let (Some(a), Some(b)) = (p.get(up..up + TILE), p.get(down..down + TILE)) {
+                        for ((v, &a), &b) in v.iter_mut().zip(a).zip(b) {
+                            *v = a as f64 + fy * (b as f64 - a as f64);
+                        }
+                    } else {
+                        for ((v, &a), &b) in v.iter_mut().zip(&p[up..up + n]).zip(&p[down..down + n]) {
+                            *v = a as f64 + fy * (b as f64 - a as f64);
+                        }
                     }
+                    for (r, &v) in rows.iter_mut().zip(&v).take(n) {
+                        r[l] = v;
+                    }
+                }
+                for (r, m) in rows.iter().zip(&mut top).take(n) {
                     *m = fold4(L, f64::NEG_INFINITY, |k| r[k], |a, b| if b > a { b } else { a });
                 }
             }
