@@ -104,14 +104,30 @@ pub struct Features<'a> {
 
 /// Builds the volume of `recipe` over `levels` disparities into `out` (`C·L·h·w` elements).
 pub fn build<T: Element>(recipe: &Recipe, feats: &Features<'_>, levels: usize, out: &mut [T]) -> Result<(), Error> {
+    build_channels(recipe, feats, levels, 0..recipe.channels(), out)
+}
+
+/// [`build`] for the volume channels `channels` only, into `out` (`channels.len()·L·h·w`
+/// elements, channel `channels.start` first): the same values as those channels of the whole
+/// volume, so disjoint ranges can be built on separate threads.
+pub fn build_channels<T: Element>(
+    recipe: &Recipe,
+    feats: &Features<'_>,
+    levels: usize,
+    channels: core::ops::Range<usize>,
+    out: &mut [T],
+) -> Result<(), Error> {
     recipe.validate()?;
+    if channels.start > channels.end || channels.end > recipe.channels() {
+        return Err(Error::Dimensions("volume channels outside the recipe"));
+    }
     let (h, w) = (feats.h, feats.w);
     let plane = h * w;
     check_len("gwc_left", feats.gwc_left.len(), recipe.gwc_features * plane)?;
     check_len("gwc_right", feats.gwc_right.len(), recipe.gwc_features * plane)?;
     check_len("cat_left", feats.cat_left.len(), recipe.cat_features * plane)?;
     check_len("cat_right", feats.cat_right.len(), recipe.cat_features * plane)?;
-    check_len("volume", out.len(), recipe.channels() * levels * plane)?;
+    check_len("volume", out.len(), channels.len() * levels * plane)?;
     if levels == 0 {
         return Err(Error::Dimensions("levels must be non-zero"));
     }
@@ -126,8 +142,10 @@ pub fn build<T: Element>(recipe: &Recipe, feats: &Features<'_>, levels: usize, o
     // group's features feature by feature (a loop over x that vectorises; per x the same
     // order as before, so the same bits), then the chunk is rounded in one slice conversion.
     let mut acc = [0.0f32; CHUNK];
-    for g in 0..recipe.groups {
-        let dst = &mut out[g * channel_len..][..channel_len];
+    // Channel `c` of the volume is `out`'s channel `c − first`.
+    let first = channels.start;
+    for g in channels.start.min(recipe.groups)..channels.end.min(recipe.groups) {
+        let dst = &mut out[(g - first) * channel_len..][..channel_len];
         for l in 0..levels.min(w) {
             for y in 0..h {
                 let row = &mut dst[(l * h + y) * w..][..w];
@@ -156,7 +174,10 @@ pub fn build<T: Element>(recipe: &Recipe, feats: &Features<'_>, levels: usize, o
     for (side, src) in [feats.cat_left, feats.cat_right].into_iter().enumerate() {
         for k in 0..fc {
             let c = recipe.groups + side * fc + k;
-            let dst = &mut out[c * channel_len..][..channel_len];
+            if !channels.contains(&c) {
+                continue;
+            }
+            let dst = &mut out[(c - first) * channel_len..][..channel_len];
             for l in 0..levels.min(w) {
                 // Left features stay at x, right features are read at x − l.
                 let shift = if side == 0 { 0 } else { l };

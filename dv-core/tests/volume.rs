@@ -1,7 +1,7 @@
 //! Cost-volume construction against a naive per-voxel reference (f32 exactly; f16 equal to
 //! the reference rounded to f16).
 
-use dv_core::volume::{build, Features, Recipe};
+use dv_core::volume::{build, build_channels, Features, Recipe};
 use dv_core::Pcg32;
 use half::f16;
 
@@ -73,6 +73,30 @@ fn matches_naive_reference() {
         for (a, b) in got16.iter().zip(&want) {
             assert_eq!(*a, f16::from_f32(*b));
         }
+        // Any channel range (how dv-tract splits the build across threads) gives those
+        // channels of the whole volume.
+        let per = levels * h * w;
+        for start in 0..r.channels() {
+            for end in start..=r.channels() {
+                let mut part = vec![1.0f32; (end - start) * per];
+                build_channels(&r, &f, levels, start..end, &mut part).unwrap();
+                assert_eq!(
+                    part,
+                    want[start * per..end * per],
+                    "channels {start}..{end}, recipe {r:?}"
+                );
+            }
+        }
+        let mut one = vec![0.0f32; per];
+        let c = r.channels();
+        assert!(
+            build_channels(&r, &f, levels, c..c + 1, &mut one).is_err(),
+            "past the recipe"
+        );
+        assert!(
+            build_channels(&r, &f, levels, 0..1, &mut one[1..]).is_err(),
+            "wrong length"
+        );
     }
 }
 

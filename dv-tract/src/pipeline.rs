@@ -6,7 +6,7 @@ use crate::bundle::{Bundle, LEVELS};
 use crate::error::{Error, Result};
 use crate::graph::{self, int8_file, Feed, FirstLayer, Graph, PeeledInput, Plan, Planned, Precision};
 use dv_core::config::Config;
-use dv_core::volume::{build, Features, VolumeData, VolumeView};
+use dv_core::volume::{build_channels, Features, VolumeData, VolumeView};
 use dv_core::{Aggregator, Grid, NoiseSource, Pcg32, Pixels, Sampler, TimeBias, Workspace};
 use half::f16;
 use std::collections::HashMap;
@@ -662,10 +662,30 @@ impl Pipeline {
             h: grid.h(),
             w: grid.w(),
         };
-        // `build` writes every element, so last frame's values need no clearing.
+        // The build writes every element, so last frame's values need no clearing.
         let len = recipe.channels() * LEVELS * grid.cells();
         let mut volume = reuse(std::mem::take(&mut self.frame_buffers.volume), len, false);
-        build(&recipe, &feats, LEVELS, &mut volume)?;
+        let channels = recipe.channels();
+        let bands = self.options.threads.clamp(1, channels);
+        if bands == 1 {
+            build_channels(&recipe, &feats, LEVELS, 0..channels, &mut volume)?;
+        } else {
+            // One band of whole channels per thread (the same values as one band).
+            let per = channels.div_ceil(bands);
+            let (recipe, feats) = (&recipe, &feats);
+            std::thread::scope(|s| {
+                let jobs: Vec<_> = volume
+                    .chunks_mut(per * LEVELS * grid.cells())
+                    .enumerate()
+                    .map(|(i, part)| {
+                        let first = i * per;
+                        let range = first..first + part.len() / (LEVELS * grid.cells());
+                        s.spawn(move || build_channels(recipe, feats, LEVELS, range, part))
+                    })
+                    .collect();
+                join_bands(jobs)
+            })?;
+        }
         timings.volume = t0.elapsed();
         Ok(Front {
             pw,
