@@ -121,6 +121,10 @@ fn infer_pfm_equals_dv_tract_bit_for_bit_and_png_is_kitti() {
     // The allocator policy changes where memory lives, never a bit of the result.
     let kept = t.path().join("kept.pfm");
     ok(&["infer", s(&l), s(&r), "-o", s(&kept), "--keep-heap"]);
+    // Two threads split tract's matmuls, the volume (by channel) and the regression (by row)
+    // into bands computed exactly as one band would be.
+    let two = t.path().join("two.pfm");
+    ok(&["infer", s(&l), s(&r), "-o", s(&two), "--threads", "2"]);
     let (w, h, d) = read_pfm(&pfm);
     let want = direct(&l, &r, Some(default_preset()), 0);
     assert_eq!((w, h), (160, 64));
@@ -129,6 +133,7 @@ fn infer_pfm_equals_dv_tract_bit_for_bit_and_png_is_kitti() {
         "the binary must reproduce dv-tract exactly (same seed, same target)"
     );
     assert_eq!(read_pfm(&kept).2, d, "--keep-heap changed the disparity");
+    assert_eq!(read_pfm(&two).2, d, "--threads 2 changed the disparity");
     let k = image::open(&png).unwrap().into_luma16();
     let max_err = k
         .pixels()
