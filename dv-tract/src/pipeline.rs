@@ -372,18 +372,18 @@ impl Aggregator for Graphs<'_> {
 }
 
 /// `f(units, band, scratch)` over `out` split into bands of whole units (`unit` values each:
-/// output channels or cost levels), one band per thread (`threads`), each with its own
+/// output channels, cost levels or volume channels), one band per thread (`threads`), each with its own
 /// `scratch` f32s. The scratch is allocated here, in the calling thread: band threads that
 /// allocate get allocator arenas of their own, whose freed memory stays resident.
-fn in_bands<F>(
+fn in_bands<T: Send, F>(
     threads: usize,
-    out: &mut [f32],
+    out: &mut [T],
     unit: usize,
     scratch: usize,
     f: F,
 ) -> std::result::Result<(), dv_core::Error>
 where
-    F: Fn(std::ops::Range<usize>, &mut [f32], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
+    F: Fn(std::ops::Range<usize>, &mut [T], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
 {
     let units = out.len().checked_div(unit).unwrap_or(0);
     let bands = threads.clamp(1, units.max(1));
@@ -665,27 +665,14 @@ impl Pipeline {
         // The build writes every element, so last frame's values need no clearing.
         let len = recipe.channels() * LEVELS * grid.cells();
         let mut volume = reuse(std::mem::take(&mut self.frame_buffers.volume), len, false);
-        let channels = recipe.channels();
-        let bands = self.options.threads.clamp(1, channels);
-        if bands == 1 {
-            build_channels(&recipe, &feats, LEVELS, 0..channels, &mut volume)?;
-        } else {
-            // One band of whole channels per thread (the same values as one band).
-            let per = channels.div_ceil(bands);
-            let (recipe, feats) = (&recipe, &feats);
-            std::thread::scope(|s| {
-                let jobs: Vec<_> = volume
-                    .chunks_mut(per * LEVELS * grid.cells())
-                    .enumerate()
-                    .map(|(i, part)| {
-                        let first = i * per;
-                        let range = first..first + part.len() / (LEVELS * grid.cells());
-                        s.spawn(move || build_channels(recipe, feats, LEVELS, range, part))
-                    })
-                    .collect();
-                join_bands(jobs)
-            })?;
-        }
+        // One band of whole channels per thread (the same values as one band).
+        in_bands(
+            self.options.threads,
+            &mut volume,
+            LEVELS * grid.cells(),
+            0,
+            |channels, part, _| build_channels(&recipe, &feats, LEVELS, channels, part),
+        )?;
         timings.volume = t0.elapsed();
         Ok(Front {
             pw,
