@@ -84,8 +84,8 @@ fn exp_reduced(r: f32, n: f32) -> f32 {
 
 /// Per-pixel scratch, structure-of-arrays over levels and segments.
 struct Scratch<const L: usize> {
-    /// Rows `g¹, g³, g⁵, g⁷` of `g_k = e^{(c_k − c_max)/8}` per level (`c_max` ≥ every level), then a zero row, so
-    /// that segment `L − 1` may read level `L` (its result is discarded).
+    /// Rows `g¹, g³, g⁵, g⁷` of `g_k = e^{(c_k − c_max)/8}` per level (`c_max` ≥ every level),
+    /// then a zero row, so that segment `L − 1` may read level `L` (its result is discarded).
     pow: [[f32; L]; 5],
     /// `terms[j][k]`: the weight of `D = 4k + 2 + j` (segment `k`, term `j`) up to a common
     /// factor.
@@ -225,11 +225,12 @@ const FAST_TOTAL_MIN: f64 = 1e-10;
 fn pixel<const L: usize>(c: &[f64], c_max: f64, s: &mut Scratch<L>, with_u: bool) -> (f32, f32) {
     let n = L - 1; // segments
     let c = &c[..L];
-    // `g_k`'s argument `x = (c_k − c_max)/8 ≤ 0` (to an ulp) is formed and reduced to `x = n·ln2 + r` in
-    // f64, so `r` is exact to f32 rounding however large `|x|`: next to a sharp peak the
-    // largest term is `g_peak⁷·g_k` with `x` far below 0, and an f32 `x` would carry an
-    // absolute error of ~2e-6 there (two near-equal modes far apart move the disparity ~30 px
-    // per unit of logit difference). Then the f32 polynomial on whole f32 vectors.
+    // `g_k`'s argument `x = (c_k − c_max)/8 ≤ 0` (to an ulp) is formed and reduced to
+    // `x = n·ln2 + r` in f64, so `r` is exact to f32 rounding however large `|x|`: next to a
+    // sharp peak the largest term is `g_peak⁷·g_k` with `x` far below 0, and an f32 `x` would
+    // carry an absolute error of ~2e-6 there (two near-equal modes far apart move the
+    // disparity ~30 px per unit of logit difference). Then the f32 polynomial on whole f32
+    // vectors.
     const ROUND: f64 = 6_755_399_441_055_744.0; // 1.5·2⁵²: adding it rounds to an integer
     let pow = s.pow.as_flattened_mut();
     let (rs, ns) = pow[..2 * L].split_at_mut(L);
