@@ -159,46 +159,49 @@ impl<const L: usize> Scratch<L> {
     }
 }
 
-/// `f(0) ⊕ … ⊕ f(n−1)` folded in four lanes from `init` (independent chains, so it
-/// pipelines and vectorises; one running value would be one long dependency chain). The lanes
-/// are combined `(0 ⊕ 2) ⊕ (1 ⊕ 3)`, which LLVM's SLP pass pairs into vector halves.
+/// `f(0) ⊕ … ⊕ f(n−1)` folded in `W` lanes from `init` (independent chains, so it pipelines
+/// and vectorises; one running value would be one long dependency chain). The lanes are
+/// combined by halving, lane `i` with lane `i + W/2` (for four: `(0 ⊕ 2) ⊕ (1 ⊕ 3)`), which
+/// LLVM's SLP pass pairs into vector halves. `W` is a power of two.
 #[inline(always)]
-fn fold4(n: usize, init: f64, mut f: impl FnMut(usize) -> f64, op: impl Fn(f64, f64) -> f64) -> f64 {
-    let mut acc = [init; 4];
+fn fold<const W: usize>(n: usize, init: f64, mut f: impl FnMut(usize) -> f64, op: impl Fn(f64, f64) -> f64) -> f64 {
+    let mut acc = [init; W];
     let mut k = 0;
-    while k + 4 <= n {
+    while k + W <= n {
         for (i, a) in acc.iter_mut().enumerate() {
             *a = op(*a, f(k + i));
         }
-        k += 4;
+        k += W;
     }
     for (i, kk) in (k..n).enumerate() {
         acc[i] = op(acc[i], f(kk));
     }
-    op(op(acc[0], acc[2]), op(acc[1], acc[3]))
+    let mut width = W;
+    while width > 1 {
+        width /= 2;
+        for i in 0..width {
+            acc[i] = op(acc[i], acc[i + width]);
+        }
+    }
+    acc[0]
 }
 
-/// Sum of `f(k)` over `k < n` in eight f64 lanes (two vectors: half the dependency chain).
+/// The largest `f(k)` over `k < n` in four lanes (`−∞` when `n = 0`).
 #[inline(always)]
-fn sum8(n: usize, mut f: impl FnMut(usize) -> f64) -> f64 {
-    let mut acc = [0.0f64; 8];
-    let mut k = 0;
-    while k + 8 <= n {
-        for (i, a) in acc.iter_mut().enumerate() {
-            *a += f(k + i);
-        }
-        k += 8;
-    }
-    for (i, kk) in (k..n).enumerate() {
-        acc[i] += f(kk);
-    }
-    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+fn max4(n: usize, f: impl FnMut(usize) -> f64) -> f64 {
+    fold::<4>(n, f64::NEG_INFINITY, f, |a, b| if b > a { b } else { a })
 }
 
 /// Sum of `f(k)` over `k < n` in four f64 lanes.
 #[inline(always)]
 fn sum4(n: usize, f: impl FnMut(usize) -> f64) -> f64 {
-    fold4(n, 0.0, f, |a, b| a + b)
+    fold::<4>(n, 0.0, f, |a, b| a + b)
+}
+
+/// Sum of `f(k)` over `k < n` in eight f64 lanes (two vectors: half the dependency chain).
+#[inline(always)]
+fn sum8(n: usize, f: impl FnMut(usize) -> f64) -> f64 {
+    fold::<8>(n, 0.0, f, |a, b| a + b)
 }
 
 /// Below this total (relative to the reference `c_max` ≥ every level, whose `e^0 = 1` need
@@ -416,7 +419,7 @@ fn rows<const L: usize>(job: Job<'_>) {
                     }
                 }
                 for (r, m) in rows.iter().zip(&mut top).take(n) {
-                    *m = fold4(L, f64::NEG_INFINITY, |k| r[k], |a, b| if b > a { b } else { a });
+                    *m = max4(L, |k| r[k]);
                 }
             }
             let (a, b, fx) = (&rows[x0 - x_start], &rows[x1 - x_start], fx as f64);
