@@ -6,8 +6,8 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use dv_core::ddim::{EpsCoef, StepCoef};
 use dv_core::volume::{build, Features, Recipe};
 use dv_core::{
-    filter, regress, twohot, Down, Grid, Head, Map, NoiseSource, Pcg32, Pixels, Pointwise, Schedule, VolumeData,
-    VolumeView,
+    filter, regress, twohot, Conv2d, Down, Grid, Head, Map, NoiseSource, Pcg32, Pixels, Pointwise, Schedule,
+    VolumeData, VolumeView,
 };
 use half::f16;
 use std::hint::black_box;
@@ -95,6 +95,28 @@ fn kernels(c: &mut Criterion) {
                 0..16,
                 &mut strided,
                 &mut down_scratch,
+            )
+            .unwrap()
+        })
+    });
+
+    // The reference encoder's residual-block conv: 32 → 32, 3×3, residual + ReLU, 1/4 res.
+    let (conv_w, conv_b) = (rand(32 * 32 * 9), rand(32));
+    let mut conv_packed = vec![0.0; Conv2d::packed_len(32, 32, 3)];
+    Conv2d::pack(&conv_w, 32, 32, 3, &mut conv_packed).unwrap();
+    let conv = Conv2d::new(&conv_packed, &conv_b, 32, 3).unwrap();
+    let (feat, res) = (rand(32 * cells), rand(32 * cells));
+    let (mut conv_out, mut conv_scratch) = (vec![0.0; 32 * cells], vec![0.0; conv.scratch_len(grid.w())]);
+    g.bench_function("conv2d_c32_o32_k3_residual", |b| {
+        b.iter(|| {
+            conv.run(
+                black_box(&feat),
+                (grid.h(), grid.w()),
+                Some(&res),
+                true,
+                0..32,
+                &mut conv_out,
+                &mut conv_scratch,
             )
             .unwrap()
         })

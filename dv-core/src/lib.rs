@@ -45,11 +45,12 @@
 //! ```
 //!
 //! Modules follow the paper's concepts: [`schedule`], [`twohot`], [`filter`], [`ddim`],
-//! [`renewal`], [`integrate`], [`regress`], [`down`], [`head`], [`pointwise`], [`upsample`], [`volume`], [`noise`], [`metrics`], and the loop
+//! [`renewal`], [`integrate`], [`regress`], [`down`], [`head`], [`pointwise`], [`conv2d`], [`upsample`], [`volume`], [`noise`], [`metrics`], and the loop
 //! in [`sampler`], configured by [`config`].
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
 
 pub mod config;
+pub mod conv2d;
 pub mod ddim;
 pub mod down;
 pub mod error;
@@ -71,6 +72,7 @@ pub mod volume;
 pub mod workspace;
 
 pub use config::{Config, EpsFrom, Preset, Start};
+pub use conv2d::Conv2d;
 pub use down::Down;
 pub use error::{Error, SampleError};
 pub use filter::TimeBias;

@@ -1,0 +1,616 @@
+//! The feature extractor's stride-1 2-D convolutions (`k × k`, `k` = 1 or 3, zero padding
+//! `k / 2`), with the residual add and ReLU of its residual blocks fused into the write.
+//!
+//! Why it lives here rather than in the graph: tract runs a 3×3 convolution as a matrix
+//! product over a lazily built im2col matrix, and the gather that packs its panels costs about
+//! a third of the convolution (the reference encoder's eight 3×3 32 → 32 convolutions at 1/4
+//! resolution were 45 of its 68 ms at 640×480, 2.7–4× onnxruntime's direct kernels). Here
+//! each output row reads its `k` zero-padded input rows per channel from a small scratch that
+//! stays in cache, and a register tile of output channels × columns accumulates every
+//! channel and tap with fused multiply-adds, so the output is written once. `dv-tract` peels
+//! the encoder's residual blocks and 1×1 heads off its graph at plan time (when it finds them)
+//! and runs them here.
+//!
+//! ```
+//! use dv_core::conv2d::Conv2d;
+//! // One channel in and out, a 3×3 box sum plus 0.5, then ReLU.
+//! let weights = [1.0f32; 9];
+//! let mut packed = vec![0.0f32; Conv2d::packed_len(1, 1, 3)];
+//! Conv2d::pack(&weights, 1, 1, 3, &mut packed)?;
+//! let conv = Conv2d::new(&packed, &[0.5], 1, 3)?;
+//! let x = [1.0f32, 2.0, 3.0, 4.0]; // 2×2
+//! let mut out = [0.0f32; 4];
+//! let mut scratch = vec![0.0f32; conv.scratch_len(2)];
+//! conv.run(&x, (2, 2), None, true, 0..1, &mut out, &mut scratch)?;
+//! assert_eq!(out, [10.5; 4]); // every output sees all four inputs
+//! # Ok::<(), dv_core::Error>(())
+//! ```
+
+use crate::error::{check_len, Error};
+use core::ops::Range;
+
+/// Output channels per block of packed weights (the widest register tile's height).
+const BLOCK: usize = 8;
+/// Columns of the widest register tile: rows are padded to a multiple of it.
+const MAX_COLS: usize = 32;
+
+/// Packed weights (see [`Conv2d::pack`]) and biases of a stride-1 `k × k` convolution.
+#[derive(Debug, Clone, Copy)]
+pub struct Conv2d<'a> {
+    packed: &'a [f32],
+    bias: &'a [f32],
+    inputs: usize,
+    k: usize,
+}
+
+impl<'a> Conv2d<'a> {
+    /// f32s [`Conv2d::pack`] writes for `outputs` channels of `inputs` channels, `k × k`.
+    pub const fn packed_len(inputs: usize, outputs: usize, k: usize) -> usize {
+        outputs.div_ceil(BLOCK) * BLOCK * inputs * k * k
+    }
+
+    /// Reorders `weights` (`[O][C][k][k]`, PyTorch's order) into blocks of eight output
+    /// channels, each `[C][k][k][8]` (the eight weights one input tap meets adjacent), the last
+    /// block zero-filled past `O`.
+    pub fn pack(weights: &[f32], inputs: usize, outputs: usize, k: usize, packed: &mut [f32]) -> Result<(), Error> {
+        if !(k == 1 || k == 3) || inputs == 0 || outputs == 0 {
+            return Err(Error::Dimensions("conv2d kernels are 1×1 or 3×3, with channels"));
+        }
+        let taps = inputs * k * k;
+        check_len("conv2d weights", weights.len(), outputs * taps)?;
+        check_len(
+            "conv2d packed weights",
+            packed.len(),
+            Self::packed_len(inputs, outputs, k),
+        )?;
+        for (b, block) in packed.chunks_exact_mut(BLOCK * taps).enumerate() {
+            for (t, lanes) in block.chunks_exact_mut(BLOCK).enumerate() {
+                for (j, p) in lanes.iter_mut().enumerate() {
+                    let o = b * BLOCK + j;
+                    *p = if o < outputs { weights[o * taps + t] } else { 0.0 };
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// A convolution from `inputs` channels to `bias.len()`, `k × k`, over `packed` (as
+    /// [`Conv2d::pack`] wrote it); all finite.
+    pub fn new(packed: &'a [f32], bias: &'a [f32], inputs: usize, k: usize) -> Result<Self, Error> {
+        if !(k == 1 || k == 3) || inputs == 0 || bias.is_empty() {
+            return Err(Error::Dimensions("conv2d kernels are 1×1 or 3×3, with channels"));
+        }
+        check_len(
+            "conv2d packed weights",
+            packed.len(),
+            Self::packed_len(inputs, bias.len(), k),
+        )?;
+        if !packed.iter().chain(bias).all(|w| w.is_finite()) {
+            return Err(Error::NonFinite("conv2d weights"));
+        }
+        Ok(Conv2d {
+            packed,
+            bias,
+            inputs,
+            k,
+        })
+    }
+
+    /// Input channels `C`.
+    pub fn inputs(&self) -> usize {
+        self.inputs
+    }
+
+    /// Output channels `O`.
+    pub fn outputs(&self) -> usize {
+        self.bias.len()
+    }
+
+    /// Kernel side `k`.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// f32s of scratch [`Conv2d::run`] needs for rows `w` wide: `k` padded rows per channel.
+    pub fn scratch_len(&self, w: usize) -> usize {
+        self.inputs * self.k * padded(w, self.k)
+    }
+
+    /// `out[o][y][x] = act(bias[o] + Σ_{c,i,j} weights[o][c][i][j] · x[c][y+i−k/2][x+j−k/2]
+    /// (+ residual[o][y][x]))` with zeros outside the `h × w` image, the sum in channel then
+    /// tap order with fused multiply-adds (the same bits on every target and instruction set),
+    /// `act` ReLU when `relu`, for the output channels `outputs` (`out` holds exactly those:
+    /// `outputs.len()·h·w` values; `residual` holds all `O·h·w`). Any split of the output
+    /// channels (one band per thread) gives bit-identical values.
+    #[allow(clippy::too_many_arguments)] // one call per layer; a struct would only rename them
+    pub fn run(
+        &self,
+        x: &[f32],
+        (h, w): (usize, usize),
+        residual: Option<&[f32]>,
+        relu: bool,
+        outputs: Range<usize>,
+        out: &mut [f32],
+        scratch: &mut [f32],
+    ) -> Result<(), Error> {
+        let plane = h * w;
+        if plane == 0 {
+            return Err(Error::Dimensions("conv2d image is empty"));
+        }
+        if outputs.start >= outputs.end || outputs.end > self.outputs() {
+            return Err(Error::Dimensions("conv2d output channels out of range"));
+        }
+        check_len("conv2d input", x.len(), self.inputs * plane)?;
+        check_len("conv2d output", out.len(), outputs.len() * plane)?;
+        check_len("conv2d scratch", scratch.len(), self.scratch_len(w))?;
+        if let Some(r) = residual {
+            check_len("conv2d residual", r.len(), self.outputs() * plane)?;
+        }
+        rows_any(Job {
+            conv: self,
+            x,
+            dims: (h, w),
+            residual,
+            relu,
+            outputs,
+            out,
+            scratch,
+        });
+        Ok(())
+    }
+}
+
+/// A padded scratch row's length: `k − 1` border columns and room for a whole last tile.
+fn padded(w: usize, k: usize) -> usize {
+    w.div_ceil(MAX_COLS) * MAX_COLS + k - 1
+}
+
+/// One call's arguments, checked.
+struct Job<'c, 'a> {
+    conv: &'c Conv2d<'a>,
+    x: &'c [f32],
+    dims: (usize, usize),
+    residual: Option<&'c [f32]>,
+    relu: bool,
+    outputs: Range<usize>,
+    out: &'c mut [f32],
+    scratch: &'c mut [f32],
+}
+
+/// The rows on the widest tile the CPU's registers hold: 8 channels × 32 columns (16 of 32
+/// AVX-512 registers), 4 × 16 with AVX2 (8 of 16) and NEON (16 of 32), 4 × 16 portable
+/// code elsewhere (armv7, x86 without `std`: scalar, slow). Every
+/// copy sums in the same order with fused multiply-adds, so all give the same bits. On x86
+/// and AArch64 the tiles are written with intrinsics: LLVM vectorised the portable tile
+/// across output channels with gathers on x86 (23× slower) and not at all on AArch64.
+fn rows_any(job: Job<'_, '_>) {
+    #[cfg(all(any(test, feature = "std"), target_arch = "x86_64"))]
+    {
+        let fma = std::is_x86_feature_detected!("fma");
+        if fma && std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F and FMA, the features `rows_avx512` enables.
+            #[allow(unsafe_code)]
+            unsafe {
+                x86::rows_avx512(job)
+            };
+            return;
+        }
+        if fma && std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 and FMA, the features `rows_avx2` enables.
+            #[allow(unsafe_code)]
+            unsafe {
+                x86::rows_avx2(job)
+            };
+            return;
+        }
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        // SAFETY: NEON is part of every AArch64 target.
+        #[allow(unsafe_code)]
+        unsafe {
+            arm::rows_neon(job)
+        };
+    }
+    #[cfg(not(target_arch = "aarch64"))]
+    rows_loop::<4, 16>(job, tile::<4, 16>)
+}
+
+/// Fills the scratch with each row's `k` padded input rows, then runs the tiles of every
+/// block of output channels that meets `outputs`.
+#[inline(always)]
+fn rows_loop<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(Tile<'_>) -> [[f32; XT]; CO]) {
+    let Job {
+        conv,
+        x,
+        dims: (h, w),
+        residual,
+        relu,
+        outputs,
+        out,
+        scratch,
+    } = job;
+    let (k, inputs, plane) = (conv.k, conv.inputs, h * w);
+    let wp = padded(w, k);
+    let taps = inputs * k * k;
+    let half = k / 2;
+    for y in 0..h {
+        for (r, row) in scratch.chunks_exact_mut(wp).enumerate() {
+            let (c, i) = (r / k, r % k);
+            row.fill(0.0);
+            // Input row y + i − k/2, zero outside the image (the padding).
+            if let Some(src) = (y + i).checked_sub(half).filter(|&yy| yy < h) {
+                let start = c * plane + src * w;
+                row[half..half + w].copy_from_slice(&x[start..start + w]);
+            }
+        }
+        let mut o = outputs.start - outputs.start % CO;
+        while o < outputs.end {
+            let block = &conv.packed[(o / BLOCK) * BLOCK * taps..][..BLOCK * taps];
+            let lane = o % BLOCK;
+            let mut x0 = 0;
+            while x0 < w {
+                let acc = tile(Tile {
+                    rows: scratch,
+                    wp,
+                    x0,
+                    weights: &block[lane..],
+                    inputs,
+                    k,
+                });
+                let cols = XT.min(w - x0);
+                for (j, a) in acc.iter().enumerate() {
+                    let oc = o + j;
+                    if !outputs.contains(&oc) {
+                        continue;
+                    }
+                    let at = y * w + x0;
+                    let dst = &mut out[(oc - outputs.start) * plane + at..][..cols];
+                    let res = residual.map(|r| &r[oc * plane + at..][..cols]);
+                    let b = conv.bias[oc];
+                    for (i, d) in dst.iter_mut().enumerate() {
+                        let mut v = a[i] + b;
+                        if let Some(r) = res {
+                            v += r[i];
+                        }
+                        *d = if relu { v.max(0.0) } else { v };
+                    }
+                }
+                x0 += XT;
+            }
+            o += CO;
+        }
+    }
+}
+
+/// One register tile's inputs: the scratch rows (`k` per channel, `wp` apart), the first
+/// column, and the packed weights from the tile's first lane (a block's `[C][k][k][8]`).
+#[derive(Clone, Copy)]
+struct Tile<'r> {
+    rows: &'r [f32],
+    wp: usize,
+    x0: usize,
+    weights: &'r [f32],
+    inputs: usize,
+    k: usize,
+}
+
+/// `CO` output channels × `XT` columns: every channel's `k` scratch rows, every tap, one
+/// fused multiply-add each (portable; the x86 copies below do the same in registers).
+#[cfg_attr(target_arch = "aarch64", allow(dead_code))] // the tests' reference there
+#[inline(always)]
+fn tile<const CO: usize, const XT: usize>(t: Tile<'_>) -> [[f32; XT]; CO] {
+    let mut acc = [[0.0f32; XT]; CO];
+    let k = t.k;
+    for c in 0..t.inputs {
+        for i in 0..k {
+            let row = &t.rows[(c * k + i) * t.wp + t.x0..][..XT + k - 1];
+            for j in 0..k {
+                let Ok(xs) = <&[f32; XT]>::try_from(&row[j..j + XT]) else {
+                    continue;
+                };
+                let wt = &t.weights[((c * k + i) * k + j) * BLOCK..][..CO];
+                for (a, &wv) in acc.iter_mut().zip(wt) {
+                    axpy(a, wv, xs);
+                }
+            }
+        }
+    }
+    acc
+}
+
+/// Defines `$tile::<K>`, the portable [`tile`]'s loop and order in intrinsics (each
+/// accumulator row `$vecs` registers of `$lanes` f32s, `$co` rows), and `$rows`, the rows on
+/// it, both compiled with `$feat`. `$fma(w, x, acc)` is `w·x + acc` rounded once.
+macro_rules! simd_tile {
+    ($tile:ident, $rows:ident, $feat:literal, $v:ty, $lanes:literal, $co:literal, $vecs:literal,
+     $zero:expr, $load:ident, $set1:ident, $fma:ident, $store:ident) => {
+        #[target_feature(enable = $feat)]
+        fn $tile<const K: usize>(t: Tile<'_>) -> [[f32; $lanes * $vecs]; $co] {
+            let mut acc: [[$v; $vecs]; $co] = [[$zero; $vecs]; $co];
+            for c in 0..t.inputs {
+                let wc = &t.weights[c * K * K * BLOCK..][..(K * K - 1) * BLOCK + $co];
+                for i in 0..K {
+                    let row = &t.rows[(c * K + i) * t.wp + t.x0..][..$lanes * $vecs + K - 1];
+                    for j in 0..K {
+                        let xs = &row[j..j + $lanes * $vecs];
+                        let mut x: [$v; $vecs] = [$zero; $vecs];
+                        for (v, xv) in x.iter_mut().enumerate() {
+                            // SAFETY: `xs` holds `$vecs` vectors of `$lanes` f32s.
+                            *xv = unsafe { $load(xs.as_ptr().add(v * $lanes)) };
+                        }
+                        let wt = &wc[(i * K + j) * BLOCK..][..$co];
+                        for (a, &w) in acc.iter_mut().zip(wt) {
+                            let w = $set1(w);
+                            for (s, &xv) in a.iter_mut().zip(&x) {
+                                *s = $fma(w, xv, *s);
+                            }
+                        }
+                    }
+                }
+            }
+            let mut out = [[0.0f32; $lanes * $vecs]; $co];
+            for (o, a) in out.iter_mut().zip(&acc) {
+                for (v, &s) in a.iter().enumerate() {
+                    // SAFETY: `o` holds `$vecs` vectors of `$lanes` f32s.
+                    unsafe { $store(o.as_mut_ptr().add(v * $lanes), s) };
+                }
+            }
+            out
+        }
+
+        #[target_feature(enable = $feat)]
+        pub(super) fn $rows(job: Job<'_, '_>) {
+            rows_loop::<$co, { $lanes * $vecs }>(job, |t| match t.k {
+                1 => $tile::<1>(t),
+                _ => $tile::<3>(t),
+            })
+        }
+    };
+}
+
+/// The register tiles in AVX-512 and AVX2 intrinsics.
+#[cfg(all(any(test, feature = "std"), target_arch = "x86_64"))]
+#[allow(unsafe_code)]
+mod x86 {
+    use super::{rows_loop, Job, Tile, BLOCK};
+    use core::arch::x86_64::*;
+
+    simd_tile!(
+        tile_avx512,
+        rows_avx512,
+        "avx512f,fma",
+        __m512,
+        16,
+        8,
+        2,
+        _mm512_setzero_ps(),
+        _mm512_loadu_ps,
+        _mm512_set1_ps,
+        _mm512_fmadd_ps,
+        _mm512_storeu_ps
+    );
+    simd_tile!(
+        tile_avx2,
+        rows_avx2,
+        "avx2,fma",
+        __m256,
+        8,
+        4,
+        2,
+        _mm256_setzero_ps(),
+        _mm256_loadu_ps,
+        _mm256_set1_ps,
+        _mm256_fmadd_ps,
+        _mm256_storeu_ps
+    );
+}
+
+/// The register tile in NEON intrinsics (every AArch64 core has NEON and its FMA): the
+/// portable tile compiled to scalar `fmadd`s with the accumulators on the stack.
+#[cfg(target_arch = "aarch64")]
+#[allow(unsafe_code)]
+mod arm {
+    use super::{rows_loop, Job, Tile, BLOCK};
+    use core::arch::aarch64::*;
+
+    /// `w·x + acc`, one rounding.
+    #[inline]
+    #[target_feature(enable = "neon")]
+    fn fma(w: float32x4_t, x: float32x4_t, acc: float32x4_t) -> float32x4_t {
+        vfmaq_f32(acc, w, x)
+    }
+
+    simd_tile!(
+        tile_neon,
+        rows_neon,
+        "neon",
+        float32x4_t,
+        4,
+        4,
+        4,
+        vdupq_n_f32(0.0),
+        vld1q_f32,
+        vdupq_n_f32,
+        fma,
+        vst1q_f32
+    );
+}
+
+/// `acc += w · x`, one fused multiply-add per lane.
+#[cfg_attr(target_arch = "aarch64", allow(dead_code))]
+#[inline(always)]
+fn axpy<const N: usize>(acc: &mut [f32; N], w: f32, x: &[f32; N]) {
+    for i in 0..N {
+        acc[i] = fma(w, x[i], acc[i]);
+    }
+}
+
+/// `a·b + c` rounded once: the hardware instruction where the target or the dispatched copy
+/// has one, so every copy gives the same bits.
+#[cfg_attr(target_arch = "aarch64", allow(dead_code))]
+#[inline(always)]
+fn fma(a: f32, b: f32, c: f32) -> f32 {
+    #[cfg(any(test, feature = "std"))]
+    {
+        a.mul_add(b, c)
+    }
+    #[cfg(not(any(test, feature = "std")))]
+    {
+        libm::fmaf(a, b, c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The definition in f64.
+    fn naive(x: &[f32], wts: &[f32], bias: &[f32], (c, h, w): (usize, usize, usize), k: usize) -> Vec<f64> {
+        let o = bias.len();
+        let half = k as isize / 2;
+        let mut out = vec![0.0f64; o * h * w];
+        for oc in 0..o {
+            for y in 0..h {
+                for xx in 0..w {
+                    let mut s = f64::from(bias[oc]);
+                    for ci in 0..c {
+                        for i in 0..k {
+                            for j in 0..k {
+                                let (yy, xs) = (y as isize + i as isize - half, xx as isize + j as isize - half);
+                                if yy < 0 || xs < 0 || yy >= h as isize || xs >= w as isize {
+                                    continue;
+                                }
+                                let v = x[(ci * h + yy as usize) * w + xs as usize];
+                                s += f64::from(wts[((oc * c + ci) * k + i) * k + j]) * f64::from(v);
+                            }
+                        }
+                    }
+                    out[(oc * h + y) * w + xx] = s;
+                }
+            }
+        }
+        out
+    }
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        (0..n)
+            .map(|i| {
+                let v = (i as u32)
+                    .wrapping_mul(2_654_435_761)
+                    .wrapping_add(seed.wrapping_mul(40_503));
+                (v >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_the_definition_on_odd_sizes() {
+        for &(c, o, h, w, k) in &[(3, 5, 7, 37, 3), (32, 32, 5, 40, 3), (8, 4, 3, 33, 1), (2, 9, 1, 1, 3)] {
+            let x = values(c * h * w, 1);
+            let wts = values(o * c * k * k, 2);
+            let bias = values(o, 3);
+            let res = values(o * h * w, 4);
+            let mut packed = vec![0.0; Conv2d::packed_len(c, o, k)];
+            Conv2d::pack(&wts, c, o, k, &mut packed).unwrap();
+            let conv = Conv2d::new(&packed, &bias, c, k).unwrap();
+            let want = naive(&x, &wts, &bias, (c, h, w), k);
+            let mut scratch = vec![0.0; conv.scratch_len(w)];
+            for (residual, relu) in [(None, false), (Some(&res[..]), true)] {
+                let mut out = vec![0.0; o * h * w];
+                conv.run(&x, (h, w), residual, relu, 0..o, &mut out, &mut scratch)
+                    .unwrap();
+                for (i, (&got, &n)) in out.iter().zip(&want).enumerate() {
+                    let mut n = n + residual.map_or(0.0, |r| f64::from(r[i]));
+                    if relu {
+                        n = n.max(0.0);
+                    }
+                    let tol = 1e-5 * (c * k * k) as f64;
+                    assert!(
+                        (f64::from(got) - n).abs() <= tol,
+                        "c{c} o{o} {h}×{w} k{k} at {i}: {got} vs {n}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn channel_bands_are_bit_identical() {
+        let (c, o, h, w) = (6, 19, 4, 21);
+        let (x, wts, bias) = (values(c * h * w, 5), values(o * c * 9, 6), values(o, 7));
+        let mut packed = vec![0.0; Conv2d::packed_len(c, o, 3)];
+        Conv2d::pack(&wts, c, o, 3, &mut packed).unwrap();
+        let conv = Conv2d::new(&packed, &bias, c, 3).unwrap();
+        let mut scratch = vec![0.0; conv.scratch_len(w)];
+        let mut whole = vec![0.0; o * h * w];
+        conv.run(&x, (h, w), None, true, 0..o, &mut whole, &mut scratch)
+            .unwrap();
+        for band in [0..3, 3..11, 11..16, 16..19] {
+            let mut part = vec![0.0; band.len() * h * w];
+            conv.run(&x, (h, w), None, true, band.clone(), &mut part, &mut scratch)
+                .unwrap();
+            assert_eq!(part, whole[band.start * h * w..band.end * h * w], "{band:?}");
+        }
+    }
+
+    #[test]
+    fn the_intrinsic_tiles_give_the_portable_tiles_bits() {
+        for k in [1, 3] {
+            let (c, o, h, w) = (7, 13, 5, 45);
+            let (x, wts, bias, res) = (
+                values(c * h * w, 8),
+                values(o * c * k * k, 9),
+                values(o, 10),
+                values(o * h * w, 11),
+            );
+            let mut packed = vec![0.0; Conv2d::packed_len(c, o, k)];
+            Conv2d::pack(&wts, c, o, k, &mut packed).unwrap();
+            let conv = Conv2d::new(&packed, &bias, c, k).unwrap();
+            let mut scratch = vec![0.0; conv.scratch_len(w)];
+            let (mut fast, mut portable) = (vec![0.0; o * h * w], vec![0.0; o * h * w]);
+            conv.run(&x, (h, w), Some(&res), true, 0..o, &mut fast, &mut scratch)
+                .unwrap();
+            let job = Job {
+                conv: &conv,
+                x: &x,
+                dims: (h, w),
+                residual: Some(&res),
+                relu: true,
+                outputs: 0..o,
+                out: &mut portable,
+                scratch: &mut scratch,
+            };
+            rows_loop::<4, 16>(job, tile::<4, 16>);
+            assert!(
+                fast.iter().zip(&portable).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "k = {k}"
+            );
+        }
+    }
+
+    #[test]
+    fn refuses_bad_shapes_and_values() {
+        let mut packed = vec![0.0; Conv2d::packed_len(2, 3, 3)];
+        assert!(Conv2d::pack(&[0.0; 54], 2, 3, 5, &mut packed).is_err());
+        assert!(Conv2d::pack(&[0.0; 53], 2, 3, 3, &mut packed).is_err());
+        Conv2d::pack(&[0.0; 54], 2, 3, 3, &mut packed).unwrap();
+        assert!(Conv2d::new(&packed, &[0.0; 9], 2, 3).is_err()); // two blocks
+        assert!(Conv2d::new(&packed, &[0.0, f32::NAN, 0.0], 2, 3).is_err());
+        let conv = Conv2d::new(&packed, &[0.0; 3], 2, 3).unwrap();
+        let mut scratch = vec![0.0; conv.scratch_len(4)];
+        let (x, mut out) = (vec![0.0; 2 * 8], vec![0.0; 3 * 8]);
+        assert!(conv.run(&x, (2, 4), None, false, 0..4, &mut out, &mut scratch).is_err());
+        assert!(conv.run(&x, (2, 4), None, false, 1..1, &mut out, &mut scratch).is_err());
+        assert!(conv
+            .run(&x, (2, 40), None, false, 0..3, &mut out, &mut scratch)
+            .is_err());
+        assert!(conv
+            .run(&x, (2, 4), Some(&[0.0; 3]), false, 0..3, &mut out, &mut scratch)
+            .is_err());
+        assert!(conv
+            .run(&x[..15], (2, 4), None, false, 0..3, &mut out, &mut scratch)
+            .is_err());
+        assert!(conv.run(&x, (2, 4), None, false, 0..3, &mut out, &mut scratch).is_ok());
+    }
+}
