@@ -115,7 +115,7 @@ impl PeeledHead {
             }
         }
         let node = model.node(out.node);
-        let conv = plain_conv3d(node, 3, 1, 1)?;
+        let conv = plain_conv(node, 3, 3, 1, 1)?;
         if conv.pool_spec.output_channels != 1 {
             return None;
         }
@@ -252,10 +252,10 @@ impl PeeledInput {
 
     /// A plain convolution of `node` (data from the volume), with the outlet it replaces.
     fn conv(model: &TypedModel, node: &TypedNode, filtered: bool) -> Option<(PeeledInput, OutletId)> {
-        let (layer, conv) = if let Some(c) = plain_conv3d(node, 1, 0, 1) {
+        let (layer, conv) = if let Some(c) = plain_conv(node, 3, 1, 0, 1) {
             (FirstLayer::Pointwise, c)
         } else {
-            (FirstLayer::Down, plain_conv3d(node, 3, 1, 2)?)
+            (FirstLayer::Down, plain_conv(node, 3, 3, 1, 2)?)
         };
         let (o, c) = (conv.pool_spec.output_channels, conv.pool_spec.input_channels);
         let taps = if layer == FirstLayer::Down {
@@ -419,6 +419,224 @@ impl PeeledTail {
     }
 }
 
+/// Where a peeled convolution's data comes from: the plan's `i`-th output, or step `i`'s.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Value {
+    /// The plan's output `i`.
+    Plan(usize),
+    /// The output of [`PeeledConvs::steps`]`[i]`.
+    Step(usize),
+}
+
+/// One stride-1 2-D convolution of [`PeeledConvs`], with the residual add and ReLU after it.
+#[derive(Debug, Clone)]
+pub(crate) struct ConvStep {
+    /// The weights packed for `dv_core::conv2d` ([`dv_core::Conv2d::pack`]).
+    pub(crate) packed: Vec<f32>,
+    /// One per output channel.
+    pub(crate) bias: Vec<f32>,
+    /// Input channels.
+    pub(crate) inputs: usize,
+    /// Kernel side (1 or 3).
+    pub(crate) k: usize,
+    /// Its data.
+    pub(crate) input: Value,
+    /// The value added to its output (a residual block's skip), before the ReLU.
+    pub(crate) residual: Option<Value>,
+    /// Whether a ReLU follows.
+    pub(crate) relu: bool,
+    /// Its output `[O, h, w]`.
+    pub(crate) dims: [usize; 3],
+}
+
+impl ConvStep {
+    /// The `dv-core` view of it.
+    pub(crate) fn conv(&self) -> std::result::Result<dv_core::Conv2d<'_>, dv_core::Error> {
+        dv_core::Conv2d::new(&self.packed, &self.bias, self.inputs, self.k)
+    }
+}
+
+/// A graph's trailing stride-1 2-D convolutions (1×1 or 3×3, zero padding `k / 2`, constant
+/// weights and bias, f32, batch 1), each with the residual add and ReLU that follow it, taken
+/// out of the plan to run in `dv_core::conv2d`: tract packs a lazy im2col matrix for each 3×3
+/// one, and the reference encoder's eight 32 → 32 residual-block convolutions were 45 of its
+/// 68 ms at 640×480 (2.7–4× onnxruntime). The plan's outputs become the data those layers
+/// start from (the encoder's stem features).
+#[derive(Debug, Clone)]
+pub(crate) struct PeeledConvs {
+    /// In an order where every step's data comes before it.
+    pub(crate) steps: Vec<ConvStep>,
+    /// Each graph output's value, in the graph's output order.
+    pub(crate) outputs: Vec<Value>,
+    /// The plan's outputs' shapes `[C, h, w]`.
+    pub(crate) plan_dims: Vec<[usize; 3]>,
+}
+
+impl PeeledConvs {
+    /// Replaces `model`'s outputs by the data of the trailing layers described above, walking
+    /// back from each output; `None` (model unchanged) when no output ends in one.
+    fn peel(model: &mut TypedModel) -> Option<PeeledConvs> {
+        let mut walk = ConvWalk::default();
+        let outputs: Vec<Value> = model
+            .outputs
+            .clone()
+            .into_iter()
+            .map(|o| walk.value(model, o))
+            .collect();
+        if walk.steps.is_empty() {
+            return None;
+        }
+        let plan_dims = walk.plan.iter().map(|&o| chw(model, o)).collect::<Option<Vec<_>>>()?;
+        model.outputs = walk.plan;
+        Some(PeeledConvs {
+            steps: walk.steps,
+            outputs,
+            plan_dims,
+        })
+    }
+}
+
+/// [`PeeledConvs::peel`]'s state: the values found so far.
+#[derive(Default)]
+struct ConvWalk {
+    seen: HashMap<OutletId, Value>,
+    plan: Vec<OutletId>,
+    steps: Vec<ConvStep>,
+}
+
+impl ConvWalk {
+    /// `outlet`'s value: a step when it ends in a layer `dv_core::conv2d` runs (its data
+    /// walked first), else a plan output.
+    fn value(&mut self, model: &TypedModel, outlet: OutletId) -> Value {
+        // One value for an outlet and its no-op casts (NNEF graphs have them): computed once.
+        let outlet = before_casts(model, outlet);
+        if let Some(&v) = self.seen.get(&outlet) {
+            return v;
+        }
+        let v = match self.step(model, outlet) {
+            Some(step) => {
+                self.steps.push(step);
+                Value::Step(self.steps.len() - 1)
+            }
+            None => {
+                self.plan.push(outlet);
+                Value::Plan(self.plan.len() - 1)
+            }
+        };
+        self.seen.insert(outlet, v);
+        v
+    }
+
+    /// The step `outlet` is — `[relu](conv(x) [+ r])` — with its data's values.
+    fn step(&mut self, model: &TypedModel, outlet: OutletId) -> Option<ConvStep> {
+        let (relu, sum) = match relu_of(model, outlet) {
+            Some(x) => (true, x),
+            None => (false, before_casts(model, outlet)),
+        };
+        let n = model.node(sum.node);
+        let (conv, residual) = if binary(n, "Add") {
+            let (a, b) = (n.inputs[0], n.inputs[1]);
+            [(b, a), (a, b)].into_iter().find_map(|(c, r)| {
+                let c = before_casts(model, c);
+                let alone = model.outlet_successors(c).len() == 1;
+                (alone && chw(model, r)? == chw(model, c)?).then_some((conv2d_layer(model, c)?, Some(r)))
+            })?
+        } else {
+            (conv2d_layer(model, sum)?, None)
+        };
+        let (data, mut step) = conv;
+        step.input = self.value(model, data);
+        step.residual = residual.map(|r| self.value(model, r));
+        step.relu = relu;
+        Some(step)
+    }
+}
+
+/// The convolution at `outlet` when `dv_core::conv2d` runs it (see [`PeeledConvs`]): its
+/// data's outlet and the step, its data and residual yet to be set.
+fn conv2d_layer(model: &TypedModel, outlet: OutletId) -> Option<(OutletId, ConvStep)> {
+    let node = model.node(outlet.node);
+    let Some(conv) = [1, 3].into_iter().find_map(|k| plain_conv(node, 2, k, k / 2, 1)) else {
+        return einsum_1x1(model, outlet);
+    };
+    let k = conv.pool_spec.kernel_shape[0];
+    let (inputs, outputs) = (conv.pool_spec.input_channels, conv.pool_spec.output_channels);
+    let [c, h, w] = chw(model, node.inputs[0])?;
+    let (weights, bias) = (const_f32(model, node.inputs[1])?, const_f32(model, node.inputs[2])?);
+    if c != inputs || chw(model, outlet)? != [outputs, h, w] || bias.len() != outputs {
+        return None;
+    }
+    let mut packed = vec![0.0; dv_core::Conv2d::packed_len(inputs, outputs, k)];
+    dv_core::Conv2d::pack(&weights, inputs, outputs, k, &mut packed).ok()?;
+    let step = ConvStep {
+        packed,
+        bias,
+        inputs,
+        k,
+        input: Value::Plan(0),
+        residual: None,
+        relu: false,
+        dims: [outputs, h, w],
+    };
+    step.conv().ok()?;
+    Some((node.inputs[0], step))
+}
+
+/// A 1×1 convolution as a decluttered NNEF graph writes it: `unmerge(W·merge(x) + b)`, the
+/// merge and unmerge reshapes of the spatial axes (`[1, C, h, w]` ↔ `[1, C, h·w]`), `W`
+/// `[1, O, C]` in an `amk,akn->amn` product (through no-op casts), `b` `[1, O, 1]`.
+fn einsum_1x1(model: &TypedModel, outlet: OutletId) -> Option<(OutletId, ConvStep)> {
+    use tract_nnef::tract_core::ops::{change_axes::AxisOp, einsum::EinSum};
+    let spatial = |n: &TypedNode, merge: bool| match n.op_as::<AxisOp>() {
+        Some(AxisOp::Reshape(2, from, to)) => (from.len(), to.len()) == if merge { (2, 1) } else { (1, 2) },
+        _ => false,
+    };
+    let [o, h, w] = chw(model, outlet)?;
+    let unmerge = model.node(outlet.node);
+    if !spatial(unmerge, false) {
+        return None;
+    }
+    let add = model.node(before_casts(model, unmerge.inputs[0]).node);
+    if !binary(add, "Add") {
+        return None;
+    }
+    let (product, bias) = [(0, 1), (1, 0)].into_iter().find_map(|(p, b)| {
+        let n = model.node(before_casts(model, add.inputs[p]).node);
+        let e = n.op_as::<EinSum>()?;
+        let bias_shape = model.outlet_fact(add.inputs[b]).ok()?.shape.as_concrete()?.to_vec();
+        let plain = e.q_params.is_none() && e.axes.to_string() == "amk,akn->amn" && bias_shape == [1, o, 1];
+        plain.then_some((n, const_f32(model, add.inputs[b])?))
+    })?;
+    let merge = model.node(product.inputs[1].node);
+    let weights = const_f32(model, product.inputs[0])?;
+    let [c, hh, ww] = chw(model, *merge.inputs.first()?)?;
+    if !spatial(merge, true) || (hh, ww) != (h, w) || weights.len() != o * c {
+        return None;
+    }
+    let mut packed = vec![0.0; dv_core::Conv2d::packed_len(c, o, 1)];
+    dv_core::Conv2d::pack(&weights, c, o, 1, &mut packed).ok()?;
+    let step = ConvStep {
+        packed,
+        bias,
+        inputs: c,
+        k: 1,
+        input: Value::Plan(0),
+        residual: None,
+        relu: false,
+        dims: [o, h, w],
+    };
+    step.conv().ok()?;
+    Some((merge.inputs[0], step))
+}
+
+/// `[C, h, w]` of an f32 `[1, C, h, w]` outlet.
+fn chw(model: &TypedModel, outlet: OutletId) -> Option<[usize; 3]> {
+    match f32_shape(model, outlet)?[..] {
+        [1, c, h, w] => Some([c, h, w]),
+        _ => None,
+    }
+}
+
 /// Whether `node` is the element-wise binary op `name` (`Add`, `Mul`, `Max`) of two inputs.
 fn binary(node: &TypedNode, name: &str) -> bool {
     use tract_nnef::tract_core::ops::binary::TypedBinOp;
@@ -561,11 +779,12 @@ fn filtered(model: &TypedModel, volume: OutletId, filter: OutletId) -> Vec<Outle
     out
 }
 
-/// `node`'s convolution when it is a plain float 3-D one `dv-core` can run: NCHW, a `k×k×k`
-/// kernel (OIHW), `pad` zeros on every side, `stride` on every axis, dilation and groups 1,
-/// and its data, weights and bias as its three inputs.
-fn plain_conv3d(
+/// `node`'s convolution when it is a plain float `dims`-D one `dv-core` can run: NCHW, a
+/// `k×…×k` kernel (OIHW), `pad` zeros on every side, `stride` on every axis, dilation and
+/// groups 1, and its data, weights and bias as its three inputs.
+fn plain_conv(
     node: &TypedNode,
+    dims: usize,
     k: usize,
     pad: usize,
     stride: usize,
@@ -581,7 +800,8 @@ fn plain_conv3d(
         _ => false,
     };
     let plain = spec.data_format == DataFormat::NCHW
-        && spec.kernel_shape[..] == [k, k, k]
+        && spec.kernel_shape.len() == dims
+        && spec.kernel_shape.iter().all(|&d| d == k)
         && padding
         && all(&spec.strides, stride)
         && all(&spec.dilations, 1)
@@ -625,6 +845,8 @@ pub(crate) struct Planned {
     pub(crate) feeds: Vec<Feed>,
     /// The top between the plan's output and the head, when peeled (then `head` is too).
     pub(crate) tail: Option<PeeledTail>,
+    /// The trailing 2-D convolutions, when peeled (the encoder's residual blocks and heads).
+    pub(crate) convs: Option<PeeledConvs>,
 }
 
 /// Keeps tract off its Intel AMX int8 matrix kernel (`avx512amx_mmm_i32_16x16`) on CPUs that
@@ -776,8 +998,8 @@ impl Graph {
     }
 
     /// Plans the graph for a padded `rows × cols` frame; with `peel`, the layers
-    /// [`PeeledHead::peel`] and [`PeeledInput::peel`] recognise are returned for `dv-core` to
-    /// run instead.
+    /// [`PeeledHead::peel`], [`PeeledInput::peel`], [`PeeledTail::peel`] and
+    /// [`PeeledConvs::peel`] recognise are returned for `dv-core` to run instead.
     pub(crate) fn plan(
         &self,
         shapes: &InputShapes,
@@ -831,6 +1053,7 @@ impl Graph {
         } else {
             None
         };
+        let convs = if peel { PeeledConvs::peel(&mut typed) } else { None };
         drop_unused_inputs(&mut typed, &mut feeds).map_err(err)?;
         for feed in &feeds {
             if let Feed::Layer(p) = feed {
@@ -844,6 +1067,7 @@ impl Graph {
             head,
             feeds,
             tail,
+            convs,
         })
     }
 
@@ -1112,6 +1336,38 @@ mod tests {
             assert!(matches!(kept[0].feeds[..], [Feed::Input(0)]), "{dir}");
             assert!(matches!(kept[1].feeds[..], [Feed::Input(0), Feed::Input(1)]), "{dir}");
             assert!(kept.iter().all(|p| p.head.is_none() && p.tail.is_none()));
+        }
+    }
+
+    #[test]
+    fn encoders_end_at_their_stems_onnx_and_nnef() {
+        for dir in ["bundle", "bundle-nnef"] {
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../models")
+                .join(dir);
+            let bundle = Bundle::load(path).expect("bundle");
+            let m = bundle.manifest().clone();
+            let [img, _, _] = input_shapes(m.channels);
+            let spec = &m.graphs.encoder;
+            let g = Graph::parse(&bundle, spec, &spec.file).expect("graph");
+            let p = g
+                .plan(&[img, img], (128, 320), m.pad_multiple, Precision::F32, true)
+                .expect("plan");
+            let convs = p.convs.expect("residual blocks and heads peeled");
+            // Per image: two residual blocks (two 3×3 each) and the two 1×1 heads.
+            let ks: Vec<usize> = convs.steps.iter().map(|s| s.k).collect();
+            assert_eq!(ks.iter().filter(|&&k| k == 3).count(), 8, "{dir}: {ks:?}");
+            assert_eq!(ks.iter().filter(|&&k| k == 1).count(), 4, "{dir}: {ks:?}");
+            let residual_relus = convs.steps.iter().filter(|s| s.residual.is_some() && s.relu).count();
+            assert_eq!(residual_relus, 4, "{dir}");
+            // The plan now ends at the two stems' 32-channel features.
+            assert_eq!(convs.plan_dims, [[32, 32, 80]; 2], "{dir}");
+            assert_eq!(p.plan.model().outputs.len(), 2);
+            assert!(convs.outputs.iter().all(|v| matches!(v, Value::Step(_))));
+            let kept = g
+                .plan(&[img, img], (128, 320), m.pad_multiple, Precision::F32, false)
+                .expect("plan");
+            assert!(kept.convs.is_none() && kept.plan.model().outputs.len() == 4);
         }
     }
 

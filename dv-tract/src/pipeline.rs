@@ -4,7 +4,9 @@
 
 use crate::bundle::{Bundle, LEVELS};
 use crate::error::{Error, Result};
-use crate::graph::{self, int8_file, Feed, FirstLayer, Graph, PeeledInput, Plan, Planned, Precision};
+use crate::graph::{
+    self, int8_file, Feed, FirstLayer, Graph, PeeledConvs, PeeledInput, Plan, Planned, Precision, Value,
+};
 use dv_core::config::Config;
 use dv_core::volume::{build_channels, Features, VolumeData, VolumeView};
 use dv_core::{Aggregator, Grid, NoiseSource, Pcg32, Pixels, Sampler, TimeBias, Workspace};
@@ -89,6 +91,8 @@ pub struct Timings {
     pub prepare: Duration,
     /// Encoder graph.
     pub encoder: Duration,
+    /// The encoder's trailing convolutions run in `dv_core::conv2d` (part of `encoder`).
+    pub encoder_convs: Duration,
     /// Cost-volume construction (dv-core).
     pub volume: Duration,
     /// Base aggregator graph.
@@ -145,7 +149,7 @@ pub struct Output {
 }
 
 struct Plans {
-    encoder: Plan,
+    encoder: Planned,
     base: Planned,
     aggregator: Planned,
 }
@@ -408,6 +412,51 @@ where
     })
 }
 
+/// Runs the peeled encoder convolutions on the plan's outputs, each in bands of output
+/// channels (one per thread); returns every step's output, those no later step or graph
+/// output reads freed as soon as their last reader is done (`None`). A step that reads
+/// another step's output before it exists (not the case for a peeled graph) is an error.
+fn run_convs(convs: &PeeledConvs, plan_out: &[&[f32]], threads: usize) -> Result<Vec<Option<Vec<f32>>>> {
+    let steps = &convs.steps;
+    let mut last = vec![usize::MAX; steps.len()];
+    for (i, s) in steps.iter().enumerate() {
+        for v in std::iter::once(s.input).chain(s.residual) {
+            if let Value::Step(j) = v {
+                last[j] = i;
+            }
+        }
+    }
+    let kept: Vec<bool> = (0..steps.len())
+        .map(|j| convs.outputs.contains(&Value::Step(j)))
+        .collect();
+    let mut values: Vec<Option<Vec<f32>>> = vec![None; steps.len()];
+    for (i, s) in steps.iter().enumerate() {
+        let conv = s.conv()?;
+        let [o, h, w] = s.dims;
+        let get = |v: Value| match v {
+            Value::Plan(j) => plan_out.get(j).copied(),
+            Value::Step(j) => values.get(j).and_then(|v| v.as_deref()),
+        };
+        let missing = || Error::Input(format!("peeled convolution {i} reads a value not computed yet"));
+        let x = get(s.input).ok_or_else(missing)?;
+        let residual = match s.residual {
+            Some(r) => Some(get(r).ok_or_else(missing)?),
+            None => None,
+        };
+        let mut y = vec![0.0f32; o * h * w];
+        in_bands(threads, &mut y, h * w, conv.scratch_len(w), |range, band, scratch| {
+            conv.run(x, (h, w), residual, s.relu, range, band, scratch)
+        })?;
+        values[i] = Some(y);
+        for j in 0..i {
+            if last[j] == i && !kept[j] {
+                values[j] = None;
+            }
+        }
+    }
+    Ok(values)
+}
+
 /// Waits for every band of a `dv-core` kernel split across threads; the first error wins. A
 /// panic in a band is a bug in dv-core: it is passed on rather than hidden.
 fn join_bands(
@@ -559,7 +608,7 @@ impl Pipeline {
         let size = (ph, pw);
         let peel = !self.options.layers_in_graph;
         let plans = Plans {
-            encoder: self.encoder.plan(&[img, img], size, multiple, enc, false)?.plan,
+            encoder: self.encoder.plan(&[img, img], size, multiple, enc, peel)?,
             base: self.base.plan(&[vol], size, multiple, p, peel)?,
             aggregator: self.aggregator.plan(&[vol, filt], size, multiple, p, peel)?,
         };
@@ -569,26 +618,55 @@ impl Pipeline {
 
     /// Runs the encoder on normalised padded planes; returns the four feature maps.
     pub fn encode(&mut self, left: &[f32], right: &[f32], pw: usize, ph: usize) -> Result<[Vec<f32>; 4]> {
+        Ok(self.encode_timed(left, right, pw, ph)?.0)
+    }
+
+    /// [`Pipeline::encode`], and the time its peeled convolutions took.
+    fn encode_timed(&mut self, left: &[f32], right: &[f32], pw: usize, ph: usize) -> Result<([Vec<f32>; 4], Duration)> {
         self.ensure_plans(pw, ph)?;
-        let plan = &self.plans[&(pw, ph)].encoder;
+        let planned = &self.plans[&(pw, ph)].encoder;
         let file = &self.encoder.file;
         let shape = [1, 3, ph, pw];
         if left.len() != 3 * pw * ph || right.len() != 3 * pw * ph {
             return Err(Error::Input(format!("encoder inputs must be 3x{ph}x{pw} planes")));
         }
         let inputs = tvec![
-            graph::input(plan, 0, &shape, left)?.into(),
-            graph::input(plan, 1, &shape, right)?.into()
+            graph::input(&planned.plan, 0, &shape, left)?.into(),
+            graph::input(&planned.plan, 1, &shape, right)?.into()
         ];
-        let out = graph::run(plan, file, &self.executor, inputs, self.options.lean_heap)?;
+        let out = graph::run(&planned.plan, file, &self.executor, inputs, self.options.lean_heap)?;
         let v = &self.bundle.manifest().volume;
         let (h, w) = (ph / 4, pw / 4);
+        let want = |i: usize| [1, if i < 2 { v.gwc_features } else { v.cat_features }, h, w];
         let mut maps: [Vec<f32>; 4] = Default::default();
+        let Some(convs) = &planned.convs else {
+            for (i, map) in maps.iter_mut().enumerate() {
+                graph::output_into(file, &out[i], &want(i), map)?;
+            }
+            return Ok((maps, Duration::ZERO));
+        };
+        let t0 = Instant::now();
+        let plan_out = (convs.plan_dims.iter().enumerate())
+            .map(|(i, &[c, h, w])| graph::output_f32(file, &out[i], &[1, c, h, w]))
+            .collect::<Result<Vec<_>>>()?;
+        let mut steps = run_convs(convs, &plan_out, self.options.threads)?;
         for (i, map) in maps.iter_mut().enumerate() {
-            let f = if i < 2 { v.gwc_features } else { v.cat_features };
-            graph::output_into(file, &out[i], &[1, f, h, w], map)?;
+            let (data, dims) = match convs.outputs[i] {
+                Value::Plan(j) => (plan_out[j].to_vec(), convs.plan_dims[j]),
+                Value::Step(j) if convs.outputs[i + 1..].contains(&Value::Step(j)) => {
+                    (steps[j].clone().unwrap_or_default(), convs.steps[j].dims)
+                }
+                Value::Step(j) => (steps[j].take().unwrap_or_default(), convs.steps[j].dims),
+            };
+            if [1, dims[0], dims[1], dims[2]] != want(i) || data.len() != dims.iter().product::<usize>() {
+                return Err(Error::Interface {
+                    file: file.into(),
+                    message: format!("output {i} is {dims:?}, expected {:?}", want(i)),
+                });
+            }
+            *map = data;
         }
-        Ok(maps)
+        Ok((maps, t0.elapsed()))
     }
 
     /// Runs one aggregator graph on an f32 volume `[C][L][h][w]` of padded size `pw × ph`:
@@ -647,8 +725,9 @@ impl Pipeline {
         let (l, r) = (self.prepare(left, pw, ph), self.prepare(right, pw, ph));
         timings.prepare = t0.elapsed();
         let t0 = Instant::now();
-        let [gl, gr, cl, cr] = self.encode(&l, &r, pw, ph)?;
+        let ([gl, gr, cl, cr], convs) = self.encode_timed(&l, &r, pw, ph)?;
         timings.encoder = t0.elapsed();
+        timings.encoder_convs = convs;
         drop((l, r));
 
         let t0 = Instant::now();
