@@ -106,6 +106,7 @@ fn child(a: &BenchArgs) -> Result<ExitCode> {
         "plan_ms": ms(first.timings.plan),
         "prepare_ms": stage(&|t| ms(t.prepare)),
         "encoder_ms": stage(&|t| ms(t.encoder)),
+        "encoder_convs_ms": stage(&|t| ms(t.encoder_convs)),
         "volume_ms": stage(&|t| ms(t.volume)),
         "base_ms": stage(&|t| ms(t.base)),
         "passes": passes,
