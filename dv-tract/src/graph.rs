@@ -450,6 +450,25 @@ pub(crate) struct ConvStep {
 }
 
 impl ConvStep {
+    /// The step for `weights` (`[O][C][k][k]`) and `bias`, output `dims` `[O, h, w]`, its data
+    /// and residual yet to be set (`None` when `dv_core::conv2d` refuses them).
+    fn new(weights: &[f32], bias: Vec<f32>, inputs: usize, k: usize, dims: [usize; 3]) -> Option<ConvStep> {
+        let mut packed = vec![0.0; dv_core::Conv2d::packed_len(inputs, dims[0], k)];
+        dv_core::Conv2d::pack(weights, inputs, dims[0], k, &mut packed).ok()?;
+        let step = ConvStep {
+            packed,
+            bias,
+            inputs,
+            k,
+            input: Value::Plan(0),
+            residual: None,
+            relu: false,
+            dims,
+        };
+        step.conv().ok()?;
+        Some(step)
+    }
+
     /// The `dv-core` view of it.
     pub(crate) fn conv(&self) -> std::result::Result<dv_core::Conv2d<'_>, dv_core::Error> {
         dv_core::Conv2d::new(&self.packed, &self.bias, self.inputs, self.k)
@@ -566,20 +585,10 @@ fn conv2d_layer(model: &TypedModel, outlet: OutletId) -> Option<(OutletId, ConvS
     if c != inputs || chw(model, outlet)? != [outputs, h, w] || bias.len() != outputs {
         return None;
     }
-    let mut packed = vec![0.0; dv_core::Conv2d::packed_len(inputs, outputs, k)];
-    dv_core::Conv2d::pack(&weights, inputs, outputs, k, &mut packed).ok()?;
-    let step = ConvStep {
-        packed,
-        bias,
-        inputs,
-        k,
-        input: Value::Plan(0),
-        residual: None,
-        relu: false,
-        dims: [outputs, h, w],
-    };
-    step.conv().ok()?;
-    Some((node.inputs[0], step))
+    Some((
+        node.inputs[0],
+        ConvStep::new(&weights, bias, inputs, k, [outputs, h, w])?,
+    ))
 }
 
 /// A 1×1 convolution as a decluttered NNEF graph writes it: `unmerge(W·merge(x) + b)`, the
@@ -613,20 +622,7 @@ fn einsum_1x1(model: &TypedModel, outlet: OutletId) -> Option<(OutletId, ConvSte
     if !spatial(merge, true) || (hh, ww) != (h, w) || weights.len() != o * c {
         return None;
     }
-    let mut packed = vec![0.0; dv_core::Conv2d::packed_len(c, o, 1)];
-    dv_core::Conv2d::pack(&weights, c, o, 1, &mut packed).ok()?;
-    let step = ConvStep {
-        packed,
-        bias,
-        inputs: c,
-        k: 1,
-        input: Value::Plan(0),
-        residual: None,
-        relu: false,
-        dims: [o, h, w],
-    };
-    step.conv().ok()?;
-    Some((merge.inputs[0], step))
+    Some((merge.inputs[0], ConvStep::new(&weights, bias, c, 1, [o, h, w])?))
 }
 
 /// `[C, h, w]` of an f32 `[1, C, h, w]` outlet.
@@ -1286,12 +1282,17 @@ mod tests {
     use super::*;
     use crate::pipeline::input_shapes;
 
-    /// The shipped aggregators planned at a padded 320×128 (a size the NNEF bundle holds).
-    fn planned(dir: &str, peel: bool) -> Vec<Planned> {
+    /// The shipped bundle in `models/<dir>`.
+    fn shipped(dir: &str) -> Bundle {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../models")
             .join(dir);
-        let bundle = Bundle::load(path).expect("bundle");
+        Bundle::load(path).expect("bundle")
+    }
+
+    /// The shipped aggregators planned at a padded 320×128 (a size the NNEF bundle holds).
+    fn planned(dir: &str, peel: bool) -> Vec<Planned> {
+        let bundle = shipped(dir);
         let m = bundle.manifest().clone();
         let [_, vol, filt] = input_shapes(m.channels);
         [
@@ -1342,10 +1343,7 @@ mod tests {
     #[test]
     fn encoders_end_at_their_stems_onnx_and_nnef() {
         for dir in ["bundle", "bundle-nnef"] {
-            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-                .join("../models")
-                .join(dir);
-            let bundle = Bundle::load(path).expect("bundle");
+            let bundle = shipped(dir);
             let m = bundle.manifest().clone();
             let [img, _, _] = input_shapes(m.channels);
             let spec = &m.graphs.encoder;
