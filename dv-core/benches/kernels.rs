@@ -122,6 +122,31 @@ fn kernels(c: &mut Criterion) {
         })
     });
 
+    // The reference encoder's second stem conv: 16 → 32, 3×3, stride 2, ReLU, 1/2 → 1/4 res.
+    let (stem_w, stem_b) = (rand(32 * 16 * 9), rand(32));
+    let mut stem_packed = vec![0.0; Conv2d::packed_len(16, 32, 3)];
+    Conv2d::pack(&stem_w, 16, 32, 3, &mut stem_packed).unwrap();
+    let stem = Conv2d::new(&stem_packed, &stem_b, 16, 3)
+        .unwrap()
+        .with_stride(2)
+        .unwrap();
+    let half = rand(16 * 4 * cells);
+    let mut stem_scratch = vec![0.0; stem.scratch_len(2 * grid.w())];
+    g.bench_function("conv2d_c16_o32_k3_stride2", |b| {
+        b.iter(|| {
+            stem.run(
+                black_box(&half),
+                (2 * grid.h(), 2 * grid.w()),
+                None,
+                true,
+                0..32,
+                &mut conv_out,
+                &mut stem_scratch,
+            )
+            .unwrap()
+        })
+    });
+
     let x = rand(L * cells);
     let bias = [0.1f32; L];
     let mut w = vec![0.0; L * cells];

@@ -1,5 +1,5 @@
-//! The feature extractor's stride-1 2-D convolutions (`k × k`, `k` = 1 or 3, zero padding
-//! `k / 2`), with the residual add and ReLU of its residual blocks fused into the write.
+//! The feature extractor's 2-D convolutions (`k × k`, `k` = 1 or 3, zero padding `k / 2`,
+//! stride 1 or 2), with the residual add and ReLU of its residual blocks fused into the write.
 //!
 //! Why it lives here rather than in the graph: tract runs a 3×3 convolution as a matrix
 //! product over a lazily built im2col matrix, and the gather that packs its panels costs about
@@ -34,13 +34,14 @@ const BLOCK: usize = 8;
 /// Columns of the widest register tile: rows are padded to a multiple of it.
 const MAX_COLS: usize = 32;
 
-/// Packed weights (see [`Conv2d::pack`]) and biases of a stride-1 `k × k` convolution.
+/// Packed weights (see [`Conv2d::pack`]) and biases of a `k × k` convolution, stride 1 or 2.
 #[derive(Debug, Clone, Copy)]
 pub struct Conv2d<'a> {
     packed: &'a [f32],
     bias: &'a [f32],
     inputs: usize,
     k: usize,
+    stride: usize,
 }
 
 impl<'a> Conv2d<'a> {
@@ -75,7 +76,7 @@ impl<'a> Conv2d<'a> {
     }
 
     /// A convolution from `inputs` channels to `bias.len()`, `k × k`, over `packed` (as
-    /// [`Conv2d::pack`] wrote it); all finite.
+    /// [`Conv2d::pack`] wrote it); all finite. Stride 1 for now: [`Conv2d::with_stride`].
     pub fn new(packed: &'a [f32], bias: &'a [f32], inputs: usize, k: usize) -> Result<Self, Error> {
         if !(k == 1 || k == 3) || inputs == 0 || bias.is_empty() {
             return Err(Error::Dimensions("conv2d kernels are 1×1 or 3×3, with channels"));
@@ -93,7 +94,28 @@ impl<'a> Conv2d<'a> {
             bias,
             inputs,
             k,
+            stride: 1,
         })
+    }
+
+    /// The same convolution with stride `stride` (1 or 2) on both axes.
+    pub fn with_stride(self, stride: usize) -> Result<Self, Error> {
+        if !(stride == 1 || stride == 2) {
+            return Err(Error::Dimensions("conv2d strides are 1 or 2"));
+        }
+        Ok(Conv2d { stride, ..self })
+    }
+
+    /// Stride (1 or 2).
+    pub fn stride(&self) -> usize {
+        self.stride
+    }
+
+    /// The output's `(rows, columns)` for an `h × w` input: `⌊(n + 2·⌊k/2⌋ − k) / s⌋ + 1`
+    /// (`n` at stride 1, `⌈n/2⌉` at stride 2).
+    pub fn output_dims(&self, h: usize, w: usize) -> (usize, usize) {
+        let side = |n: usize| (n + 2 * (self.k / 2)).saturating_sub(self.k) / self.stride + 1;
+        (side(h), side(w))
     }
 
     /// Input channels `C`.
@@ -111,17 +133,21 @@ impl<'a> Conv2d<'a> {
         self.k
     }
 
-    /// f32s of scratch [`Conv2d::run`] needs for rows `w` wide: `k` padded rows per channel.
+    /// f32s of scratch [`Conv2d::run`] needs for input rows `w` wide: `k` padded rows per
+    /// channel at stride 1, `k·k` gathered rows (one per tap) at stride 2.
     pub fn scratch_len(&self, w: usize) -> usize {
-        self.inputs * self.k * padded(w, self.k)
+        match self.stride {
+            1 => self.inputs * self.k * padded(w, self.k),
+            _ => self.inputs * self.k * self.k * padded(self.output_dims(1, w).1, 1),
+        }
     }
 
-    /// `out[o][y][x] = act(bias[o] + Σ_{c,i,j} weights[o][c][i][j] · x[c][y+i−k/2][x+j−k/2]
+    /// `out[o][y][x] = act(bias[o] + Σ_{c,i,j} weights[o][c][i][j] · x[c][s·y+i−k/2][s·x+j−k/2]
     /// (+ residual[o][y][x]))` with zeros outside the `h × w` image, the sum in channel then
     /// tap order with fused multiply-adds (the same bits on every target and instruction set),
     /// `act` ReLU when `relu`, for the output channels `outputs` (`out` holds exactly those:
-    /// `outputs.len()·h·w` values; `residual` holds all `O·h·w`). Any split of the output
-    /// channels (one band per thread) gives bit-identical values.
+    /// `outputs.len()·ho·wo` values, [`Conv2d::output_dims`]; `residual` holds all `O·ho·wo`).
+    /// Any split of the output channels (one band per thread) gives bit-identical values.
     #[allow(clippy::too_many_arguments)] // one call per layer; a struct would only rename them
     pub fn run(
         &self,
@@ -133,18 +159,18 @@ impl<'a> Conv2d<'a> {
         out: &mut [f32],
         scratch: &mut [f32],
     ) -> Result<(), Error> {
-        let plane = h * w;
-        if plane == 0 {
+        if h * w == 0 {
             return Err(Error::Dimensions("conv2d image is empty"));
         }
         if outputs.start >= outputs.end || outputs.end > self.outputs() {
             return Err(Error::Dimensions("conv2d output channels out of range"));
         }
-        check_len("conv2d input", x.len(), self.inputs * plane)?;
-        check_len("conv2d output", out.len(), outputs.len() * plane)?;
+        let (ho, wo) = self.output_dims(h, w);
+        check_len("conv2d input", x.len(), self.inputs * h * w)?;
+        check_len("conv2d output", out.len(), outputs.len() * ho * wo)?;
         check_len("conv2d scratch", scratch.len(), self.scratch_len(w))?;
         if let Some(r) = residual {
-            check_len("conv2d residual", r.len(), self.outputs() * plane)?;
+            check_len("conv2d residual", r.len(), self.outputs() * ho * wo)?;
         }
         rows_any(Job {
             conv: self,
@@ -231,17 +257,37 @@ fn rows_loop<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(T
         scratch,
     } = job;
     let (k, inputs, plane) = (conv.k, conv.inputs, h * w);
-    let wp = padded(w, k);
+    let (ho, wo) = conv.output_dims(h, w);
     let taps = inputs * k * k;
     let half = k / 2;
-    for y in 0..h {
+    // Stride 2 runs as a 1×1 convolution of the `C·k·k` rows its taps gather for one output
+    // row (the packed `[C][k][k][8]` weights are `[C·k·k][1][1][8]`), so the tiles load whole
+    // vectors there too.
+    let (wp, tile_k, tile_inputs) = match conv.stride {
+        1 => (padded(w, k), k, inputs),
+        _ => (padded(wo, 1), 1, taps),
+    };
+    for y in 0..ho {
         for (r, row) in scratch.chunks_exact_mut(wp).enumerate() {
-            let (c, i) = (r / k, r % k);
             row.fill(0.0);
-            // Input row y + i − k/2, zero outside the image (the padding).
-            if let Some(src) = (y + i).checked_sub(half).filter(|&yy| yy < h) {
-                let start = c * plane + src * w;
-                row[half..half + w].copy_from_slice(&x[start..start + w]);
+            if conv.stride == 1 {
+                let (c, i) = (r / k, r % k);
+                // Input row y + i − k/2, zero outside the image (the padding).
+                if let Some(src) = (y + i).checked_sub(half).filter(|&yy| yy < h) {
+                    let start = c * plane + src * w;
+                    row[half..half + w].copy_from_slice(&x[start..start + w]);
+                }
+                continue;
+            }
+            // Tap (i, j) of channel c: input row 2y + i − k/2, columns 2x + j − k/2.
+            let (c, i, j) = (r / (k * k), r / k % k, r % k);
+            if let Some(src) = (2 * y + i).checked_sub(half).filter(|&yy| yy < h) {
+                let line = &x[c * plane + src * w..][..w];
+                for (xo, d) in row[..wo].iter_mut().enumerate() {
+                    if let Some(&v) = (2 * xo + j).checked_sub(half).and_then(|xi| line.get(xi)) {
+                        *d = v;
+                    }
+                }
             }
         }
         let mut o = outputs.start - outputs.start % CO;
@@ -249,24 +295,24 @@ fn rows_loop<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(T
             let block = &conv.packed[(o / BLOCK) * BLOCK * taps..][..BLOCK * taps];
             let lane = o % BLOCK;
             let mut x0 = 0;
-            while x0 < w {
+            while x0 < wo {
                 let acc = tile(Tile {
                     rows: scratch,
                     wp,
                     x0,
                     weights: &block[lane..],
-                    inputs,
-                    k,
+                    inputs: tile_inputs,
+                    k: tile_k,
                 });
-                let cols = XT.min(w - x0);
+                let cols = XT.min(wo - x0);
                 for (j, a) in acc.iter().enumerate() {
                     let oc = o + j;
                     if !outputs.contains(&oc) {
                         continue;
                     }
-                    let at = y * w + x0;
-                    let dst = &mut out[(oc - outputs.start) * plane + at..][..cols];
-                    let res = residual.map(|r| &r[oc * plane + at..][..cols]);
+                    let at = y * wo + x0;
+                    let dst = &mut out[(oc - outputs.start) * ho * wo + at..][..cols];
+                    let res = residual.map(|r| &r[oc * ho * wo + at..][..cols]);
                     let b = conv.bias[oc];
                     for (i, d) in dst.iter_mut().enumerate() {
                         let mut v = a[i] + b;
@@ -466,27 +512,28 @@ mod tests {
     use super::*;
 
     /// The definition in f64.
-    fn naive(x: &[f32], wts: &[f32], bias: &[f32], (c, h, w): (usize, usize, usize), k: usize) -> Vec<f64> {
+    fn naive(x: &[f32], wts: &[f32], bias: &[f32], (c, h, w): (usize, usize, usize), k: usize, s: usize) -> Vec<f64> {
         let o = bias.len();
         let half = k as isize / 2;
-        let mut out = vec![0.0f64; o * h * w];
+        let (ho, wo) = ((h - 1) / s + 1, (w - 1) / s + 1);
+        let mut out = vec![0.0f64; o * ho * wo];
         for oc in 0..o {
-            for y in 0..h {
-                for xx in 0..w {
-                    let mut s = f64::from(bias[oc]);
+            for y in 0..ho {
+                for xx in 0..wo {
+                    let mut sum = f64::from(bias[oc]);
                     for ci in 0..c {
                         for i in 0..k {
                             for j in 0..k {
-                                let (yy, xs) = (y as isize + i as isize - half, xx as isize + j as isize - half);
+                                let (yy, xs) = ((s * y + i) as isize - half, (s * xx + j) as isize - half);
                                 if yy < 0 || xs < 0 || yy >= h as isize || xs >= w as isize {
                                     continue;
                                 }
                                 let v = x[(ci * h + yy as usize) * w + xs as usize];
-                                s += f64::from(wts[((oc * c + ci) * k + i) * k + j]) * f64::from(v);
+                                sum += f64::from(wts[((oc * c + ci) * k + i) * k + j]) * f64::from(v);
                             }
                         }
                     }
-                    out[(oc * h + y) * w + xx] = s;
+                    out[(oc * ho + y) * wo + xx] = sum;
                 }
             }
         }
@@ -506,18 +553,32 @@ mod tests {
 
     #[test]
     fn matches_the_definition_on_odd_sizes() {
-        for &(c, o, h, w, k) in &[(3, 5, 7, 37, 3), (32, 32, 5, 40, 3), (8, 4, 3, 33, 1), (2, 9, 1, 1, 3)] {
+        let cases = [
+            (3, 5, 7, 37, 3, 1),
+            (32, 32, 5, 40, 3, 1),
+            (8, 4, 3, 33, 1, 1),
+            (2, 9, 1, 1, 3, 1),
+        ];
+        let strided = [
+            (3, 16, 9, 70, 3, 2),
+            (16, 32, 6, 65, 3, 2),
+            (5, 3, 1, 2, 3, 2),
+            (4, 6, 5, 9, 1, 2),
+        ];
+        for (c, o, h, w, k, stride) in cases.into_iter().chain(strided) {
             let x = values(c * h * w, 1);
             let wts = values(o * c * k * k, 2);
             let bias = values(o, 3);
-            let res = values(o * h * w, 4);
             let mut packed = vec![0.0; Conv2d::packed_len(c, o, k)];
             Conv2d::pack(&wts, c, o, k, &mut packed).unwrap();
-            let conv = Conv2d::new(&packed, &bias, c, k).unwrap();
-            let want = naive(&x, &wts, &bias, (c, h, w), k);
+            let conv = Conv2d::new(&packed, &bias, c, k).unwrap().with_stride(stride).unwrap();
+            let (ho, wo) = conv.output_dims(h, w);
+            assert_eq!((ho, wo), ((h - 1) / stride + 1, (w - 1) / stride + 1));
+            let res = values(o * ho * wo, 4);
+            let want = naive(&x, &wts, &bias, (c, h, w), k, stride);
             let mut scratch = vec![0.0; conv.scratch_len(w)];
             for (residual, relu) in [(None, false), (Some(&res[..]), true)] {
-                let mut out = vec![0.0; o * h * w];
+                let mut out = vec![0.0; o * ho * wo];
                 conv.run(&x, (h, w), residual, relu, 0..o, &mut out, &mut scratch)
                     .unwrap();
                 for (i, (&got, &n)) in out.iter().zip(&want).enumerate() {
@@ -528,7 +589,7 @@ mod tests {
                     let tol = 1e-5 * (c * k * k) as f64;
                     assert!(
                         (f64::from(got) - n).abs() <= tol,
-                        "c{c} o{o} {h}×{w} k{k} at {i}: {got} vs {n}"
+                        "c{c} o{o} {h}×{w} k{k} s{stride} at {i}: {got} vs {n}"
                     );
                 }
             }
@@ -556,19 +617,16 @@ mod tests {
 
     #[test]
     fn the_intrinsic_tiles_give_the_portable_tiles_bits() {
-        for k in [1, 3] {
+        for (k, stride) in [(1, 1), (3, 1), (3, 2)] {
             let (c, o, h, w) = (7, 13, 5, 45);
-            let (x, wts, bias, res) = (
-                values(c * h * w, 8),
-                values(o * c * k * k, 9),
-                values(o, 10),
-                values(o * h * w, 11),
-            );
             let mut packed = vec![0.0; Conv2d::packed_len(c, o, k)];
-            Conv2d::pack(&wts, c, o, k, &mut packed).unwrap();
-            let conv = Conv2d::new(&packed, &bias, c, k).unwrap();
+            Conv2d::pack(&values(o * c * k * k, 9), c, o, k, &mut packed).unwrap();
+            let bias = values(o, 10);
+            let conv = Conv2d::new(&packed, &bias, c, k).unwrap().with_stride(stride).unwrap();
+            let (ho, wo) = conv.output_dims(h, w);
+            let (x, res) = (values(c * h * w, 8), values(o * ho * wo, 11));
             let mut scratch = vec![0.0; conv.scratch_len(w)];
-            let (mut fast, mut portable) = (vec![0.0; o * h * w], vec![0.0; o * h * w]);
+            let (mut fast, mut portable) = (vec![0.0; o * ho * wo], vec![0.0; o * ho * wo]);
             conv.run(&x, (h, w), Some(&res), true, 0..o, &mut fast, &mut scratch)
                 .unwrap();
             let job = Job {
@@ -597,6 +655,7 @@ mod tests {
         Conv2d::pack(&[0.0; 54], 2, 3, 3, &mut packed).unwrap();
         assert!(Conv2d::new(&packed, &[0.0; 9], 2, 3).is_err()); // two blocks
         assert!(Conv2d::new(&packed, &[0.0, f32::NAN, 0.0], 2, 3).is_err());
+        assert!(Conv2d::new(&packed, &[0.0; 3], 2, 3).unwrap().with_stride(3).is_err());
         let conv = Conv2d::new(&packed, &[0.0; 3], 2, 3).unwrap();
         let mut scratch = vec![0.0; conv.scratch_len(4)];
         let (x, mut out) = (vec![0.0; 2 * 8], vec![0.0; 3 * 8]);

@@ -439,6 +439,10 @@ pub(crate) struct ConvStep {
     pub(crate) inputs: usize,
     /// Kernel side (1 or 3).
     pub(crate) k: usize,
+    /// Stride (1 or 2).
+    pub(crate) stride: usize,
+    /// Its data's `(h, w)`.
+    pub(crate) input_hw: (usize, usize),
     /// Its data.
     pub(crate) input: Value,
     /// The value added to its output (a residual block's skip), before the ReLU.
@@ -452,7 +456,13 @@ pub(crate) struct ConvStep {
 impl ConvStep {
     /// The step for `weights` (`[O][C][k][k]`) and `bias`, output `dims` `[O, h, w]`, its data
     /// and residual yet to be set (`None` when `dv_core::conv2d` refuses them).
-    fn new(weights: &[f32], bias: Vec<f32>, inputs: usize, k: usize, dims: [usize; 3]) -> Option<ConvStep> {
+    fn new(
+        weights: &[f32],
+        bias: Vec<f32>,
+        (inputs, k, stride): (usize, usize, usize),
+        input_hw: (usize, usize),
+        dims: [usize; 3],
+    ) -> Option<ConvStep> {
         let mut packed = vec![0.0; dv_core::Conv2d::packed_len(inputs, dims[0], k)];
         dv_core::Conv2d::pack(weights, inputs, dims[0], k, &mut packed).ok()?;
         let step = ConvStep {
@@ -460,27 +470,30 @@ impl ConvStep {
             bias,
             inputs,
             k,
+            stride,
+            input_hw,
             input: Value::Plan(0),
             residual: None,
             relu: false,
             dims,
         };
-        step.conv().ok()?;
-        Some(step)
+        let conv = step.conv().ok()?;
+        (conv.output_dims(input_hw.0, input_hw.1) == (dims[1], dims[2])).then_some(step)
     }
 
     /// The `dv-core` view of it.
     pub(crate) fn conv(&self) -> std::result::Result<dv_core::Conv2d<'_>, dv_core::Error> {
-        dv_core::Conv2d::new(&self.packed, &self.bias, self.inputs, self.k)
+        dv_core::Conv2d::new(&self.packed, &self.bias, self.inputs, self.k)?.with_stride(self.stride)
     }
 }
 
-/// A graph's trailing stride-1 2-D convolutions (1×1 or 3×3, zero padding `k / 2`, constant
-/// weights and bias, f32, batch 1), each with the residual add and ReLU that follow it, taken
-/// out of the plan to run in `dv_core::conv2d`: tract packs a lazy im2col matrix for each 3×3
-/// one, and the reference encoder's eight 32 → 32 residual-block convolutions were 45 of its
-/// 68 ms at 640×480 (2.7–4× onnxruntime). The plan's outputs become the data those layers
-/// start from (the encoder's stem features).
+/// A graph's trailing 2-D convolutions (1×1 or 3×3 at stride 1, 3×3 at stride 2, zero padding
+/// `k / 2`, constant weights and bias, f32, batch 1), each with the residual add and ReLU that
+/// follow it, taken out of the plan to run in `dv_core::conv2d`: tract packs a lazy im2col
+/// matrix for each 3×3 one, and the reference encoder's eight 32 → 32 residual-block
+/// convolutions were 45 of its 68 ms at 640×480 (2.7–4× onnxruntime). The plan's outputs
+/// become the data those layers start from (for the reference encoder: its two inputs, the
+/// whole encoder is peeled).
 #[derive(Debug, Clone)]
 pub(crate) struct PeeledConvs {
     /// In an order where every step's data comes before it.
@@ -575,19 +588,23 @@ impl ConvWalk {
 /// data's outlet and the step, its data and residual yet to be set.
 fn conv2d_layer(model: &TypedModel, outlet: OutletId) -> Option<(OutletId, ConvStep)> {
     let node = model.node(outlet.node);
-    let Some(conv) = [1, 3].into_iter().find_map(|k| plain_conv(node, 2, k, k / 2, 1)) else {
+    let forms = [(1, 1), (3, 1), (3, 2)];
+    let Some((conv, k, stride)) = forms
+        .into_iter()
+        .find_map(|(k, s)| Some((plain_conv(node, 2, k, k / 2, s)?, k, s)))
+    else {
         return einsum_1x1(model, outlet);
     };
-    let k = conv.pool_spec.kernel_shape[0];
     let (inputs, outputs) = (conv.pool_spec.input_channels, conv.pool_spec.output_channels);
     let [c, h, w] = chw(model, node.inputs[0])?;
+    let out = chw(model, outlet)?;
     let (weights, bias) = (const_f32(model, node.inputs[1])?, const_f32(model, node.inputs[2])?);
-    if c != inputs || chw(model, outlet)? != [outputs, h, w] || bias.len() != outputs {
+    if c != inputs || out[0] != outputs || bias.len() != outputs {
         return None;
     }
     Some((
         node.inputs[0],
-        ConvStep::new(&weights, bias, inputs, k, [outputs, h, w])?,
+        ConvStep::new(&weights, bias, (inputs, k, stride), (h, w), out)?,
     ))
 }
 
@@ -622,7 +639,10 @@ fn einsum_1x1(model: &TypedModel, outlet: OutletId) -> Option<(OutletId, ConvSte
     if !spatial(merge, true) || (hh, ww) != (h, w) || weights.len() != o * c {
         return None;
     }
-    Some((merge.inputs[0], ConvStep::new(&weights, bias, c, 1, [o, h, w])?))
+    Some((
+        merge.inputs[0],
+        ConvStep::new(&weights, bias, (c, 1, 1), (h, w), [o, h, w])?,
+    ))
 }
 
 /// `[C, h, w]` of an f32 `[1, C, h, w]` outlet.
@@ -1341,7 +1361,7 @@ mod tests {
     }
 
     #[test]
-    fn encoders_end_at_their_stems_onnx_and_nnef() {
+    fn encoders_are_peeled_whole_onnx_and_nnef() {
         for dir in ["bundle", "bundle-nnef"] {
             let bundle = shipped(dir);
             let m = bundle.manifest().clone();
@@ -1351,16 +1371,21 @@ mod tests {
             let p = g
                 .plan(&[img, img], (128, 320), m.pad_multiple, Precision::F32, true)
                 .expect("plan");
-            let convs = p.convs.expect("residual blocks and heads peeled");
-            // Per image: two residual blocks (two 3×3 each) and the two 1×1 heads.
-            let ks: Vec<usize> = convs.steps.iter().map(|s| s.k).collect();
-            assert_eq!(ks.iter().filter(|&&k| k == 3).count(), 8, "{dir}: {ks:?}");
-            assert_eq!(ks.iter().filter(|&&k| k == 1).count(), 4, "{dir}: {ks:?}");
+            let convs = p.convs.expect("the encoder peeled");
+            // Per image: the two stride-2 stem convs, two residual blocks (two 3×3 each) and
+            // the two 1×1 heads.
+            let forms: Vec<(usize, usize)> = convs.steps.iter().map(|s| (s.k, s.stride)).collect();
+            let count = |f: (usize, usize)| forms.iter().filter(|&&g| g == f).count();
+            assert_eq!(
+                (count((3, 2)), count((3, 1)), count((1, 1))),
+                (4, 8, 4),
+                "{dir}: {forms:?}"
+            );
             let residual_relus = convs.steps.iter().filter(|s| s.residual.is_some() && s.relu).count();
             assert_eq!(residual_relus, 4, "{dir}");
-            // The plan now ends at the two stems' 32-channel features.
-            assert_eq!(convs.plan_dims, [[32, 32, 80]; 2], "{dir}");
-            assert_eq!(p.plan.model().outputs.len(), 2);
+            // Nothing is left in the plan: its outputs are the two images.
+            assert_eq!(convs.plan_dims, [[3, 128, 320]; 2], "{dir}");
+            assert_eq!(p.plan.model().outputs, p.plan.model().inputs, "{dir}");
             assert!(convs.outputs.iter().all(|v| matches!(v, Value::Step(_))));
             let kept = g
                 .plan(&[img, img], (128, 320), m.pad_multiple, Precision::F32, false)

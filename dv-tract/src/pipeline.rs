@@ -432,7 +432,8 @@ fn run_convs(convs: &PeeledConvs, plan_out: &[&[f32]], threads: usize) -> Result
     let mut values: Vec<Option<Vec<f32>>> = vec![None; steps.len()];
     for (i, s) in steps.iter().enumerate() {
         let conv = s.conv()?;
-        let [o, h, w] = s.dims;
+        let [o, ho, wo] = s.dims;
+        let (h, w) = s.input_hw;
         let get = |v: Value| match v {
             Value::Plan(j) => plan_out.get(j).copied(),
             Value::Step(j) => values.get(j).and_then(|v| v.as_deref()),
@@ -443,8 +444,8 @@ fn run_convs(convs: &PeeledConvs, plan_out: &[&[f32]], threads: usize) -> Result
             Some(r) => Some(get(r).ok_or_else(missing)?),
             None => None,
         };
-        let mut y = vec![0.0f32; o * h * w];
-        in_bands(threads, &mut y, h * w, conv.scratch_len(w), |range, band, scratch| {
+        let mut y = vec![0.0f32; o * ho * wo];
+        in_bands(threads, &mut y, ho * wo, conv.scratch_len(w), |range, band, scratch| {
             conv.run(x, (h, w), residual, s.relu, range, band, scratch)
         })?;
         values[i] = Some(y);
@@ -630,11 +631,25 @@ impl Pipeline {
         if left.len() != 3 * pw * ph || right.len() != 3 * pw * ph {
             return Err(Error::Input(format!("encoder inputs must be 3x{ph}x{pw} planes")));
         }
-        let inputs = tvec![
-            graph::input(&planned.plan, 0, &shape, left)?.into(),
-            graph::input(&planned.plan, 1, &shape, right)?.into()
-        ];
-        let out = graph::run(&planned.plan, file, &self.executor, inputs, self.options.lean_heap)?;
+        // A plan that only hands its inputs on (every layer peeled, as for the reference
+        // encoder) is not run: its outputs are the inputs, by position.
+        let model = planned.plan.model();
+        let through: Option<Vec<usize>> = (planned.convs.as_ref()).and_then(|_| {
+            model
+                .outputs
+                .iter()
+                .map(|o| model.inputs.iter().position(|i| i == o))
+                .collect()
+        });
+        let out = if through.is_some() {
+            tvec![]
+        } else {
+            let inputs = tvec![
+                graph::input(&planned.plan, 0, &shape, left)?.into(),
+                graph::input(&planned.plan, 1, &shape, right)?.into()
+            ];
+            graph::run(&planned.plan, file, &self.executor, inputs, self.options.lean_heap)?
+        };
         let v = &self.bundle.manifest().volume;
         let (h, w) = (ph / 4, pw / 4);
         let want = |i: usize| [1, if i < 2 { v.gwc_features } else { v.cat_features }, h, w];
@@ -646,9 +661,17 @@ impl Pipeline {
             return Ok((maps, Duration::ZERO));
         };
         let t0 = Instant::now();
-        let plan_out = (convs.plan_dims.iter().enumerate())
-            .map(|(i, &[c, h, w])| graph::output_f32(file, &out[i], &[1, c, h, w]))
-            .collect::<Result<Vec<_>>>()?;
+        let plan_out = match &through {
+            Some(images) => (images.iter().zip(&convs.plan_dims))
+                .map(|(&j, dims)| match [left, right].get(j) {
+                    Some(x) if x.len() == dims.iter().product::<usize>() => Ok(*x),
+                    _ => Err(Error::Input(format!("encoder input {j} is not {dims:?}"))),
+                })
+                .collect::<Result<Vec<_>>>()?,
+            None => (convs.plan_dims.iter().enumerate())
+                .map(|(i, &[c, h, w])| graph::output_f32(file, &out[i], &[1, c, h, w]))
+                .collect::<Result<Vec<_>>>()?,
+        };
         let mut steps = run_convs(convs, &plan_out, self.options.threads)?;
         for (i, map) in maps.iter_mut().enumerate() {
             let (data, dims) = match convs.outputs[i] {
