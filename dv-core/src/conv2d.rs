@@ -134,11 +134,11 @@ impl<'a> Conv2d<'a> {
     }
 
     /// f32s of scratch [`Conv2d::run`] needs for input rows `w` wide: `k` padded rows per
-    /// channel at stride 1, `k·k` gathered rows (one per tap) at stride 2.
+    /// channel at stride 1, `k` rows split into odd and even columns at stride 2.
     pub fn scratch_len(&self, w: usize) -> usize {
         match self.stride {
             1 => self.inputs * self.k * padded(w, self.k),
-            _ => self.inputs * self.k * self.k * padded(self.output_dims(1, w).1, 1),
+            _ => self.inputs * self.k * 2 * padded(self.output_dims(1, w).1, 2),
         }
     }
 
@@ -239,7 +239,7 @@ fn rows_any(job: Job<'_, '_>) {
         };
     }
     #[cfg(not(target_arch = "aarch64"))]
-    rows_loop::<4, 16>(job, tile::<4, 16>)
+    rows_loop::<4, 16>(job, portable)
 }
 
 /// Fills the scratch with each row's `k` padded input rows, then runs the tiles of every
@@ -260,12 +260,9 @@ fn rows_loop<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(T
     let (ho, wo) = conv.output_dims(h, w);
     let taps = inputs * k * k;
     let half = k / 2;
-    // Stride 2 runs as a 1×1 convolution of the `C·k·k` rows its taps gather for one output
-    // row (the packed `[C][k][k][8]` weights are `[C·k·k][1][1][8]`), so the tiles load whole
-    // vectors there too.
-    let (wp, tile_k, tile_inputs) = match conv.stride {
-        1 => (padded(w, k), k, inputs),
-        _ => (padded(wo, 1), 1, taps),
+    let wp = match conv.stride {
+        1 => padded(w, k),
+        _ => padded(wo, 2),
     };
     for y in 0..ho {
         for (r, row) in scratch.chunks_exact_mut(wp).enumerate() {
@@ -279,14 +276,19 @@ fn rows_loop<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(T
                 }
                 continue;
             }
-            // Tap (i, j) of channel c: input row 2y + i − k/2, columns 2x + j − k/2.
-            let (c, i, j) = (r / (k * k), r / k % k, r % k);
+            // Stride 2: input row 2y + i − k/2 split into its odd columns `O[x] = in[2x − 1]`
+            // (`O[0]` the left padding) and its even ones `E[x] = in[2x]`, so every tap reads
+            // whole vectors ([`tap`]).
+            let (c, i, even) = (r / (2 * k), r / 2 % k, r % 2 == 1);
             if let Some(src) = (2 * y + i).checked_sub(half).filter(|&yy| yy < h) {
                 let line = &x[c * plane + src * w..][..w];
-                for (xo, d) in row[..wo].iter_mut().enumerate() {
-                    if let Some(&v) = (2 * xo + j).checked_sub(half).and_then(|xi| line.get(xi)) {
-                        *d = v;
-                    }
+                let (dst, src) = if even {
+                    (&mut row[..], &line[..])
+                } else {
+                    (&mut row[1..], &line[1..])
+                };
+                for (d, &v) in dst.iter_mut().zip(src.iter().step_by(2)) {
+                    *d = v;
                 }
             }
         }
@@ -301,8 +303,9 @@ fn rows_loop<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(T
                     wp,
                     x0,
                     weights: &block[lane..],
-                    inputs: tile_inputs,
-                    k: tile_k,
+                    inputs,
+                    k,
+                    stride: conv.stride,
                 });
                 let cols = XT.min(wo - x0);
                 for (j, a) in acc.iter().enumerate() {
@@ -329,8 +332,9 @@ fn rows_loop<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(T
     }
 }
 
-/// One register tile's inputs: the scratch rows (`k` per channel, `wp` apart), the first
-/// column, and the packed weights from the tile's first lane (a block's `[C][k][k][8]`).
+/// One register tile's inputs: the scratch rows (`wp` apart: `k` per channel at stride 1,
+/// `2k` at stride 2), the first column, and the packed weights from the tile's first lane (a
+/// block's `[C][k][k][8]`).
 #[derive(Clone, Copy)]
 struct Tile<'r> {
     rows: &'r [f32],
@@ -339,23 +343,36 @@ struct Tile<'r> {
     weights: &'r [f32],
     inputs: usize,
     k: usize,
+    stride: usize,
 }
 
-/// `CO` output channels × `XT` columns: every channel's `k` scratch rows, every tap, one
-/// fused multiply-add each (portable; the x86 copies below do the same in registers).
+/// The scratch row and column offset tap `(i, j)` of channel `c` reads from: at stride 1 row
+/// `c·K + i` from column `x + j`; at stride 2, where input column `2x + j − K/2` is wanted,
+/// the odd half (`O[x] = in[2x − 1]`) or the even half (`E[x] = in[2x]`) of that row.
+#[inline(always)]
+fn tap<const K: usize, const S: usize>(c: usize, i: usize, j: usize) -> (usize, usize) {
+    if S == 1 {
+        (c * K + i, j)
+    } else {
+        let q = j + 1 - K / 2; // input column 2x + q − 1
+        ((c * K + i) * 2 + (q & 1), q / 2)
+    }
+}
+
+/// `CO` output channels × `XT` columns: every channel's scratch rows, every tap, one fused
+/// multiply-add each (portable; the intrinsic copies below do the same in registers).
 #[cfg_attr(target_arch = "aarch64", allow(dead_code))] // the tests' reference there
 #[inline(always)]
-fn tile<const CO: usize, const XT: usize>(t: Tile<'_>) -> [[f32; XT]; CO] {
+fn tile<const CO: usize, const XT: usize, const K: usize, const S: usize>(t: Tile<'_>) -> [[f32; XT]; CO] {
     let mut acc = [[0.0f32; XT]; CO];
-    let k = t.k;
     for c in 0..t.inputs {
-        for i in 0..k {
-            let row = &t.rows[(c * k + i) * t.wp + t.x0..][..XT + k - 1];
-            for j in 0..k {
-                let Ok(xs) = <&[f32; XT]>::try_from(&row[j..j + XT]) else {
+        for i in 0..K {
+            for j in 0..K {
+                let (r, off) = tap::<K, S>(c, i, j);
+                let Ok(xs) = <&[f32; XT]>::try_from(&t.rows[r * t.wp + t.x0 + off..][..XT]) else {
                     continue;
                 };
-                let wt = &t.weights[((c * k + i) * k + j) * BLOCK..][..CO];
+                let wt = &t.weights[((c * K + i) * K + j) * BLOCK..][..CO];
                 for (a, &wv) in acc.iter_mut().zip(wt) {
                     axpy(a, wv, xs);
                 }
@@ -365,6 +382,18 @@ fn tile<const CO: usize, const XT: usize>(t: Tile<'_>) -> [[f32; XT]; CO] {
     acc
 }
 
+/// The portable tile (4 × 16) for `t`'s kernel side and stride.
+#[cfg_attr(target_arch = "aarch64", allow(dead_code))]
+#[inline(always)]
+fn portable(t: Tile<'_>) -> [[f32; 16]; 4] {
+    match (t.k, t.stride) {
+        (1, 1) => tile::<4, 16, 1, 1>(t),
+        (1, _) => tile::<4, 16, 1, 2>(t),
+        (_, 1) => tile::<4, 16, 3, 1>(t),
+        _ => tile::<4, 16, 3, 2>(t),
+    }
+}
+
 /// Defines `$tile::<K>`, the portable [`tile`]'s loop and order in intrinsics (each
 /// accumulator row `$vecs` registers of `$lanes` f32s, `$co` rows), and `$rows`, the rows on
 /// it, both compiled with `$feat`. `$fma(w, x, acc)` is `w·x + acc` rounded once.
@@ -372,14 +401,14 @@ macro_rules! simd_tile {
     ($tile:ident, $rows:ident, $feat:literal, $v:ty, $lanes:literal, $co:literal, $vecs:literal,
      $zero:expr, $load:ident, $set1:ident, $fma:ident, $store:ident) => {
         #[target_feature(enable = $feat)]
-        fn $tile<const K: usize>(t: Tile<'_>) -> [[f32; $lanes * $vecs]; $co] {
+        fn $tile<const K: usize, const S: usize>(t: Tile<'_>) -> [[f32; $lanes * $vecs]; $co] {
             let mut acc: [[$v; $vecs]; $co] = [[$zero; $vecs]; $co];
             for c in 0..t.inputs {
                 let wc = &t.weights[c * K * K * BLOCK..][..(K * K - 1) * BLOCK + $co];
                 for i in 0..K {
-                    let row = &t.rows[(c * K + i) * t.wp + t.x0..][..$lanes * $vecs + K - 1];
                     for j in 0..K {
-                        let xs = &row[j..j + $lanes * $vecs];
+                        let (r, off) = tap::<K, S>(c, i, j);
+                        let xs = &t.rows[r * t.wp + t.x0 + off..][..$lanes * $vecs];
                         let mut x: [$v; $vecs] = [$zero; $vecs];
                         for (v, xv) in x.iter_mut().enumerate() {
                             // SAFETY: `xs` holds `$vecs` vectors of `$lanes` f32s.
@@ -407,9 +436,11 @@ macro_rules! simd_tile {
 
         #[target_feature(enable = $feat)]
         pub(super) fn $rows(job: Job<'_, '_>) {
-            rows_loop::<$co, { $lanes * $vecs }>(job, |t| match t.k {
-                1 => $tile::<1>(t),
-                _ => $tile::<3>(t),
+            rows_loop::<$co, { $lanes * $vecs }>(job, |t| match (t.k, t.stride) {
+                (1, 1) => $tile::<1, 1>(t),
+                (1, _) => $tile::<1, 2>(t),
+                (_, 1) => $tile::<3, 1>(t),
+                _ => $tile::<3, 2>(t),
             })
         }
     };
@@ -419,7 +450,7 @@ macro_rules! simd_tile {
 #[cfg(all(any(test, feature = "std"), target_arch = "x86_64"))]
 #[allow(unsafe_code)]
 mod x86 {
-    use super::{rows_loop, Job, Tile, BLOCK};
+    use super::{rows_loop, tap, Job, Tile, BLOCK};
     use core::arch::x86_64::*;
 
     simd_tile!(
@@ -457,7 +488,7 @@ mod x86 {
 #[cfg(target_arch = "aarch64")]
 #[allow(unsafe_code)]
 mod arm {
-    use super::{rows_loop, Job, Tile, BLOCK};
+    use super::{rows_loop, tap, Job, Tile, BLOCK};
     use core::arch::aarch64::*;
 
     /// `w·x + acc`, one rounding.
@@ -626,7 +657,7 @@ mod tests {
             let (ho, wo) = conv.output_dims(h, w);
             let (x, res) = (values(c * h * w, 8), values(o * ho * wo, 11));
             let mut scratch = vec![0.0; conv.scratch_len(w)];
-            let (mut fast, mut portable) = (vec![0.0; o * ho * wo], vec![0.0; o * ho * wo]);
+            let (mut fast, mut reference) = (vec![0.0; o * ho * wo], vec![0.0; o * ho * wo]);
             conv.run(&x, (h, w), Some(&res), true, 0..o, &mut fast, &mut scratch)
                 .unwrap();
             let job = Job {
@@ -636,12 +667,12 @@ mod tests {
                 residual: Some(&res),
                 relu: true,
                 outputs: 0..o,
-                out: &mut portable,
+                out: &mut reference,
                 scratch: &mut scratch,
             };
-            rows_loop::<4, 16>(job, tile::<4, 16>);
+            rows_loop::<4, 16>(job, portable);
             assert!(
-                fast.iter().zip(&portable).all(|(a, b)| a.to_bits() == b.to_bits()),
+                fast.iter().zip(&reference).all(|(a, b)| a.to_bits() == b.to_bits()),
                 "k = {k}"
             );
         }

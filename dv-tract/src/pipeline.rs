@@ -430,6 +430,7 @@ fn run_convs(convs: &PeeledConvs, plan_out: &[&[f32]], threads: usize) -> Result
         .map(|j| convs.outputs.contains(&Value::Step(j)))
         .collect();
     let mut values: Vec<Option<Vec<f32>>> = vec![None; steps.len()];
+    let mut spare: Vec<Vec<f32>> = Vec::new();
     for (i, s) in steps.iter().enumerate() {
         let conv = s.conv()?;
         let [o, ho, wo] = s.dims;
@@ -444,14 +445,20 @@ fn run_convs(convs: &PeeledConvs, plan_out: &[&[f32]], threads: usize) -> Result
             Some(r) => Some(get(r).ok_or_else(missing)?),
             None => None,
         };
-        let mut y = vec![0.0f32; o * ho * wo];
+        // A freed output's buffer when one is large enough: fresh pages cost a fault each.
+        let mut y = match spare.iter().position(|b| b.capacity() >= o * ho * wo) {
+            Some(at) => spare.swap_remove(at),
+            None => Vec::new(),
+        };
+        y.clear();
+        y.resize(o * ho * wo, 0.0);
         in_bands(threads, &mut y, ho * wo, conv.scratch_len(w), |range, band, scratch| {
             conv.run(x, (h, w), residual, s.relu, range, band, scratch)
         })?;
         values[i] = Some(y);
         for j in 0..i {
             if last[j] == i && !kept[j] {
-                values[j] = None;
+                spare.extend(values[j].take());
             }
         }
     }
