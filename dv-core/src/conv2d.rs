@@ -283,7 +283,7 @@ fn rows_loop<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(T
             if let Some(src) = (2 * y + i).checked_sub(half).filter(|&yy| yy < h) {
                 let line = &x[c * plane + src * w..][..w];
                 let (dst, src) = if even {
-                    (&mut row[..], &line[..])
+                    (&mut row[..], line)
                 } else {
                     (&mut row[1..], &line[1..])
                 };
