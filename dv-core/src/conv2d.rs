@@ -397,6 +397,7 @@ fn portable(t: Tile<'_>) -> [[f32; 16]; 4] {
 /// Defines `$tile::<K>`, the portable [`tile`]'s loop and order in intrinsics (each
 /// accumulator row `$vecs` registers of `$lanes` f32s, `$co` rows), and `$rows`, the rows on
 /// it, both compiled with `$feat`. `$fma(w, x, acc)` is `w·x + acc` rounded once.
+#[cfg(any(target_arch = "aarch64", all(any(test, feature = "std"), target_arch = "x86_64")))]
 macro_rules! simd_tile {
     ($tile:ident, $rows:ident, $feat:literal, $v:ty, $lanes:literal, $co:literal, $vecs:literal,
      $zero:expr, $load:ident, $set1:ident, $fma:ident, $store:ident) => {
