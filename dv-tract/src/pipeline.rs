@@ -412,26 +412,144 @@ where
     })
 }
 
-/// Runs the peeled encoder convolutions on the plan's outputs, each in bands of output
-/// channels (one per thread); returns every step's output, those no later step or graph
-/// output reads freed as soon as their last reader is done (`None`). A step that reads
-/// another step's output before it exists (not the case for a peeled graph) is an error.
+/// Runs the peeled encoder convolutions on the plan's outputs; returns every step's output,
+/// those no later step or graph output reads freed as soon as their last reader is done
+/// (`None`). Steps that share no output (the left and the right image's) run on threads of
+/// their own when there are several threads; each step runs in bands of output channels
+/// over its group's threads. Either way the same bits. A step that reads another step's
+/// output before it exists (not the case for a peeled graph) is an error.
 fn run_convs(convs: &PeeledConvs, plan_out: &[&[f32]], threads: usize) -> Result<Vec<Option<Vec<f32>>>> {
     let steps = &convs.steps;
-    let mut last = vec![usize::MAX; steps.len()];
+    // Independent groups: union of every step with the steps it reads.
+    let mut group: Vec<usize> = (0..steps.len()).collect();
+    fn root(group: &mut [usize], mut i: usize) -> usize {
+        while group[i] != i {
+            group[i] = group[group[i]];
+            i = group[i];
+        }
+        i
+    }
     for (i, s) in steps.iter().enumerate() {
         for v in std::iter::once(s.input).chain(s.residual) {
             if let Value::Step(j) = v {
-                last[j] = i;
+                let (a, b) = (root(&mut group, i), root(&mut group, j.min(steps.len() - 1)));
+                group[a.max(b)] = a.min(b);
             }
         }
     }
-    let kept: Vec<bool> = (0..steps.len())
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    let mut roots: Vec<usize> = Vec::new();
+    for i in 0..steps.len() {
+        let r = root(&mut group, i);
+        match roots.iter().position(|&x| x == r) {
+            Some(g) => groups[g].push(i),
+            None => {
+                roots.push(r);
+                groups.push(vec![i]);
+            }
+        }
+    }
+    if threads < 2 || groups.len() < 2 {
+        let all: Vec<usize> = (0..steps.len()).collect();
+        return run_steps(convs, plan_out, &all, threads, Vec::new());
+    }
+    // Groups dealt to the threads in turn; the rest of the threads split each step.
+    let lanes = threads.min(groups.len());
+    let mut dealt: Vec<Vec<usize>> = vec![Vec::new(); lanes];
+    for (g, members) in groups.into_iter().enumerate() {
+        dealt[g % lanes].extend(members);
+    }
+    let per = threads / lanes;
+    let results: Vec<Result<Vec<Option<Vec<f32>>>>> = std::thread::scope(|scope| {
+        let jobs: Vec<_> = (dealt.iter_mut())
+            .map(|which| {
+                which.sort_unstable();
+                let which = &*which;
+                // Each group's buffers come from this thread: a band thread's own glibc arena
+                // would keep them resident after the frame (peak RSS 150 instead of 144 MB).
+                let pool = buffer_sizes(convs, which).into_iter().map(Vec::with_capacity).collect();
+                scope.spawn(move || run_steps(convs, plan_out, which, per, pool))
+            })
+            .collect();
+        jobs.into_iter()
+            .map(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+            .collect()
+    });
+    let mut values: Vec<Option<Vec<f32>>> = vec![None; steps.len()];
+    for part in results {
+        for (v, got) in values.iter_mut().zip(part?) {
+            if got.is_some() {
+                *v = got;
+            }
+        }
+    }
+    Ok(values)
+}
+
+/// Each step of `which`'s last reader among `which` (`usize::MAX`: none), and whether a graph
+/// output is its value.
+fn lifetimes(convs: &PeeledConvs, which: &[usize]) -> (Vec<usize>, Vec<bool>) {
+    let steps = &convs.steps;
+    let mut last = vec![usize::MAX; steps.len()];
+    for &i in which {
+        let s = &steps[i];
+        for v in std::iter::once(s.input).chain(s.residual) {
+            if let Value::Step(j) = v {
+                if let Some(l) = last.get_mut(j) {
+                    *l = i;
+                }
+            }
+        }
+    }
+    let kept = (0..steps.len())
         .map(|j| convs.outputs.contains(&Value::Step(j)))
         .collect();
+    (last, kept)
+}
+
+/// The smallest of `spare` that holds `need` f32s, taken out.
+fn best_fit<T>(spare: &mut Vec<T>, need: usize, cap: impl Fn(&T) -> usize) -> Option<T> {
+    let at = (0..spare.len())
+        .filter(|&k| cap(&spare[k]) >= need)
+        .min_by_key(|&k| cap(&spare[k]))?;
+    Some(spare.swap_remove(at))
+}
+
+/// The output buffers [`run_steps`] allocates for `which` when it starts with none: the same
+/// walk, on sizes.
+fn buffer_sizes(convs: &PeeledConvs, which: &[usize]) -> Vec<usize> {
+    let (last, kept) = lifetimes(convs, which);
+    let (mut spare, mut live, mut fresh) = (Vec::new(), vec![None; convs.steps.len()], Vec::new());
+    for (n, &i) in which.iter().enumerate() {
+        let need = convs.steps[i].dims.iter().product::<usize>();
+        live[i] = Some(best_fit(&mut spare, need, |&c| c).unwrap_or_else(|| {
+            fresh.push(need);
+            need
+        }));
+        for &j in &which[..n] {
+            if last[j] == i && !kept[j] {
+                spare.extend(live[j].take());
+            }
+        }
+    }
+    fresh
+}
+
+/// [`run_convs`] for the steps `which` (in order), each in bands of output channels (one per
+/// thread), output buffers taken from `spare` first; the returned outputs are indexed by
+/// step, `None` outside `which` and where freed.
+fn run_steps(
+    convs: &PeeledConvs,
+    plan_out: &[&[f32]],
+    which: &[usize],
+    threads: usize,
+    mut spare: Vec<Vec<f32>>,
+) -> Result<Vec<Option<Vec<f32>>>> {
+    let steps = &convs.steps;
+    let (last, kept) = lifetimes(convs, which);
     let mut values: Vec<Option<Vec<f32>>> = vec![None; steps.len()];
-    let mut spare: Vec<Vec<f32>> = Vec::new();
-    for (i, s) in steps.iter().enumerate() {
+    for (n, &i) in which.iter().enumerate() {
+        let s = &steps[i];
         let conv = s.conv()?;
         let [o, ho, wo] = s.dims;
         let (h, w) = s.input_hw;
@@ -446,17 +564,14 @@ fn run_convs(convs: &PeeledConvs, plan_out: &[&[f32]], threads: usize) -> Result
             None => None,
         };
         // A freed output's buffer when one is large enough: fresh pages cost a fault each.
-        let mut y = match spare.iter().position(|b| b.capacity() >= o * ho * wo) {
-            Some(at) => spare.swap_remove(at),
-            None => Vec::new(),
-        };
+        let mut y = best_fit(&mut spare, o * ho * wo, Vec::capacity).unwrap_or_default();
         y.clear();
         y.resize(o * ho * wo, 0.0);
         in_bands(threads, &mut y, ho * wo, conv.scratch_len(w), |range, band, scratch| {
             conv.run(x, (h, w), residual, s.relu, range, band, scratch)
         })?;
         values[i] = Some(y);
-        for j in 0..i {
+        for &j in &which[..n] {
             if last[j] == i && !kept[j] {
                 spare.extend(values[j].take());
             }
@@ -649,6 +764,10 @@ impl Pipeline {
                 .collect()
         });
         let out = if through.is_some() {
+            if self.options.lean_heap {
+                // What `graph::run` does first: the last frame's freed heap back to the OS.
+                crate::alloc::trim_heap();
+            }
             tvec![]
         } else {
             let inputs = tvec![
@@ -680,6 +799,11 @@ impl Pipeline {
                 .collect::<Result<Vec<_>>>()?,
         };
         let mut steps = run_convs(convs, &plan_out, self.options.threads)?;
+        if self.options.lean_heap {
+            // The steps' freed buffers lie in heap holes glibc keeps resident, under the
+            // volume and the sampler's peak (`Options::lean_heap`).
+            crate::alloc::trim_heap();
+        }
         for (i, map) in maps.iter_mut().enumerate() {
             let (data, dims) = match convs.outputs[i] {
                 Value::Plan(j) => (plan_out[j].to_vec(), convs.plan_dims[j]),
