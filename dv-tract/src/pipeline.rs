@@ -564,8 +564,9 @@ fn run_steps(
             None => None,
         };
         // A freed output's buffer when one is large enough: fresh pages cost a fault each.
+        // Its old values need no zeroing: `Conv2d::run` writes every output.
         let mut y = best_fit(&mut spare, o * ho * wo, Vec::capacity).unwrap_or_default();
-        y.clear();
+        y.truncate(o * ho * wo);
         y.resize(o * ho * wo, 0.0);
         in_bands(threads, &mut y, ho * wo, conv.scratch_len(w), |range, band, scratch| {
             conv.run(x, (h, w), residual, s.relu, range, band, scratch)
