@@ -431,9 +431,12 @@ fn run_convs(convs: &PeeledConvs, plan_out: &[&[f32]], threads: usize) -> Result
     }
     for (i, s) in steps.iter().enumerate() {
         for v in std::iter::once(s.input).chain(s.residual) {
-            if let Value::Step(j) = v {
-                let (a, b) = (root(&mut group, i), root(&mut group, j.min(steps.len() - 1)));
-                group[a.max(b)] = a.min(b);
+            match v {
+                Value::Step(j) if j < steps.len() => {
+                    let (a, b) = (root(&mut group, i), root(&mut group, j));
+                    group[a.max(b)] = a.min(b);
+                }
+                _ => {}
             }
         }
     }
