@@ -76,7 +76,7 @@ impl<'a> Conv2d<'a> {
     }
 
     /// A convolution from `inputs` channels to `bias.len()`, `k × k`, over `packed` (as
-    /// [`Conv2d::pack`] wrote it); all finite. Stride 1 for now: [`Conv2d::with_stride`].
+    /// [`Conv2d::pack`] wrote it); all finite. Stride 1; [`Conv2d::with_stride`] sets 2.
     pub fn new(packed: &'a [f32], bias: &'a [f32], inputs: usize, k: usize) -> Result<Self, Error> {
         if !(k == 1 || k == 3) || inputs == 0 || bias.is_empty() {
             return Err(Error::Dimensions("conv2d kernels are 1×1 or 3×3, with channels"));
@@ -137,8 +137,8 @@ impl<'a> Conv2d<'a> {
     /// channel at stride 1, `k` rows split into odd and even columns at stride 2.
     pub fn scratch_len(&self, w: usize) -> usize {
         match self.stride {
-            1 => self.inputs * self.k * padded(w, self.k),
-            _ => self.inputs * self.k * 2 * padded(self.output_dims(1, w).1, 2),
+            1 => self.inputs * self.k * padded(w, self.k - 1),
+            _ => self.inputs * self.k * 2 * padded(self.output_dims(1, w).1, 1),
         }
     }
 
@@ -186,9 +186,10 @@ impl<'a> Conv2d<'a> {
     }
 }
 
-/// A padded scratch row's length: `k − 1` border columns and room for a whole last tile.
-fn padded(w: usize, k: usize) -> usize {
-    w.div_ceil(MAX_COLS) * MAX_COLS + k - 1
+/// A scratch row's length: `w` columns rounded up to a whole last tile, plus `extra` (the
+/// `k − 1` border columns at stride 1; the odd half's leading zero at stride 2).
+fn padded(w: usize, extra: usize) -> usize {
+    w.div_ceil(MAX_COLS) * MAX_COLS + extra
 }
 
 /// One call's arguments, checked.
@@ -261,8 +262,8 @@ fn rows_loop<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(T
     let taps = inputs * k * k;
     let half = k / 2;
     let wp = match conv.stride {
-        1 => padded(w, k),
-        _ => padded(wo, 2),
+        1 => padded(w, k - 1),
+        _ => padded(wo, 1),
     };
     for y in 0..ho {
         for (r, row) in scratch.chunks_exact_mut(wp).enumerate() {

@@ -297,7 +297,7 @@ impl PeeledInput {
         let product = only(OutletId::new(node.id, 0))?;
         let einsum = product.op_as::<EinSum>()?;
         let weights = const_f32(model, product.inputs[0])?;
-        let plain = einsum.q_params.is_none() && einsum.axes.to_string() == "amk,akn->amn";
+        let plain = channel_product(einsum);
         let shape = f32_shape(model, OutletId::new(product.id, 0))?;
         let o = *shape.get(1)?;
         if !plain || product.inputs[1] != OutletId::new(node.id, 0) || weights.len() != o * c {
@@ -428,7 +428,7 @@ pub(crate) enum Value {
     Step(usize),
 }
 
-/// One stride-1 2-D convolution of [`PeeledConvs`], with the residual add and ReLU after it.
+/// One 2-D convolution of [`PeeledConvs`], with the residual add and ReLU after it.
 #[derive(Debug, Clone)]
 pub(crate) struct ConvStep {
     /// The weights packed for `dv_core::conv2d` ([`dv_core::Conv2d::pack`]).
@@ -630,7 +630,7 @@ fn einsum_1x1(model: &TypedModel, outlet: OutletId) -> Option<(OutletId, ConvSte
         let n = model.node(before_casts(model, add.inputs[p]).node);
         let e = n.op_as::<EinSum>()?;
         let bias_shape = model.outlet_fact(add.inputs[b]).ok()?.shape.as_concrete()?.to_vec();
-        let plain = e.q_params.is_none() && e.axes.to_string() == "amk,akn->amn" && bias_shape == [1, o, 1];
+        let plain = channel_product(e) && bias_shape == [1, o, 1];
         plain.then_some((n, const_f32(model, add.inputs[b])?))
     })?;
     let merge = model.node(product.inputs[1].node);
@@ -643,6 +643,12 @@ fn einsum_1x1(model: &TypedModel, outlet: OutletId) -> Option<(OutletId, ConvSte
         merge.inputs[0],
         ConvStep::new(&weights, bias, (c, 1, 1), (h, w), [o, h, w])?,
     ))
+}
+
+/// Whether `e` is the float product `amk,akn->amn` a decluttered 1×1 convolution becomes
+/// (weights `[1, O, C]` times data `[1, C, n]`).
+fn channel_product(e: &tract_nnef::tract_core::ops::einsum::EinSum) -> bool {
+    e.q_params.is_none() && e.axes.to_string() == "amk,akn->amn"
 }
 
 /// `[C, h, w]` of an f32 `[1, C, h, w]` outlet.
@@ -861,7 +867,7 @@ pub(crate) struct Planned {
     pub(crate) feeds: Vec<Feed>,
     /// The top between the plan's output and the head, when peeled (then `head` is too).
     pub(crate) tail: Option<PeeledTail>,
-    /// The trailing 2-D convolutions, when peeled (the encoder's residual blocks and heads).
+    /// The trailing 2-D convolutions, when peeled (the whole reference encoder).
     pub(crate) convs: Option<PeeledConvs>,
 }
 

@@ -91,7 +91,8 @@ pub struct Timings {
     pub prepare: Duration,
     /// Encoder graph.
     pub encoder: Duration,
-    /// The encoder's trailing convolutions run in `dv_core::conv2d` (part of `encoder`).
+    /// The encoder's layers run in `dv_core::conv2d` (part of `encoder`; all of them for the
+    /// reference encoder).
     pub encoder_convs: Duration,
     /// Cost-volume construction (dv-core).
     pub volume: Duration,
