@@ -6,7 +6,7 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use dv_core::ddim::{EpsCoef, StepCoef};
 use dv_core::volume::{build, Features, Recipe};
 use dv_core::{
-    filter, regress, twohot, Conv2d, Down, Grid, Head, Map, NoiseSource, Pcg32, Pixels, Pointwise, Schedule,
+    filter, regress, twohot, Conv2d, Conv3d, Grid, Head, Map, NoiseSource, Pcg32, Pixels, Pointwise, Schedule,
     VolumeData, VolumeView,
 };
 use half::f16;
@@ -83,18 +83,40 @@ fn kernels(c: &mut Criterion) {
 
     // The reference aggregators' first strided conv: the f16 volume times W, 16 → 16 channels.
     let (down_w, down_b) = (rand(16 * 16 * 27), rand(16));
-    let down = Down::new(&down_w, &down_b).unwrap();
-    let (lo, ho, wo) = Down::output_dims(&view);
+    let mut down_packed = vec![0.0; Conv3d::packed_len(16, 16)];
+    Conv3d::pack(&down_w, 16, 16, &mut down_packed).unwrap();
+    let down = Conv3d::new(&down_packed, &down_b, 16).unwrap().with_stride(2).unwrap();
+    let (lo, ho, wo) = down.output_dims(&view);
     let mut strided = vec![0.0; 16 * lo * ho * wo];
-    let mut down_scratch = vec![0.0; Down::scratch_len(&view)];
+    let mut down_scratch = vec![0.0; down.scratch_len(&view)];
     g.bench_function("down_c16_o16_filtered", |b| {
         b.iter(|| {
             down.run(
                 black_box(&view),
                 Some(&w_filter),
+                true,
                 0..16,
                 &mut strided,
                 &mut down_scratch,
+            )
+            .unwrap()
+        })
+    });
+
+    // The stride-1 conv behind it at 1/8 resolution (its f32 output in, 16 → 16, ReLU).
+    let eighth = rand(16 * lo * ho * wo);
+    let eighth_view = VolumeView::new(VolumeData::F32(&eighth), 16, lo, ho, wo).unwrap();
+    let mid = Conv3d::new(&down_packed, &down_b, 16).unwrap();
+    let mut mid_scratch = vec![0.0; mid.scratch_len(&eighth_view)];
+    g.bench_function("conv3d_c16_o16_eighth", |b| {
+        b.iter(|| {
+            mid.run(
+                black_box(&eighth_view),
+                None,
+                true,
+                0..16,
+                &mut strided,
+                &mut mid_scratch,
             )
             .unwrap()
         })

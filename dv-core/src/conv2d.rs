@@ -188,7 +188,7 @@ impl<'a> Conv2d<'a> {
 
 /// A scratch row's length: `w` columns rounded up to a whole last tile, plus `extra` (the
 /// `k − 1` border columns at stride 1; the odd half's leading zero at stride 2).
-fn padded(w: usize, extra: usize) -> usize {
+pub(crate) fn padded(w: usize, extra: usize) -> usize {
     w.div_ceil(MAX_COLS) * MAX_COLS + extra
 }
 
@@ -210,7 +210,7 @@ struct Job<'c, 'a> {
 /// copy sums in the same order with fused multiply-adds, so all give the same bits. On x86
 /// and AArch64 the tiles are written with intrinsics: LLVM vectorised the portable tile
 /// across output channels with gathers on x86 (23× slower) and not at all on AArch64.
-fn rows_any(job: Job<'_, '_>) {
+pub(crate) fn rows_any(job: impl Rows) {
     #[cfg(all(any(test, feature = "std"), target_arch = "x86_64"))]
     {
         let fma = std::is_x86_feature_detected!("fma");
@@ -240,13 +240,29 @@ fn rows_any(job: Job<'_, '_>) {
         };
     }
     #[cfg(not(target_arch = "aarch64"))]
-    rows_loop::<4, 16>(job, portable)
+    job.rows::<4, 16>(portable)
 }
 
-/// Fills the scratch with each row's `k` padded input rows, then runs the tiles of every
-/// block of output channels that meets `outputs`.
+/// A checked call whose output rows run on a register tile ([`Tile`]): a convolution here,
+/// and [`crate::conv3d`]'s 3-D ones. `rows` must be `#[inline(always)]`, so that it is compiled with the
+/// dispatched copy's instruction set.
+pub(crate) trait Rows {
+    /// Every output row, each of its tiles computed by `tile`.
+    fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>) -> [[f32; XT]; CO]);
+}
+
+impl Rows for Job<'_, '_> {
+    /// Fills the scratch with each row's `k` padded input rows, then runs the tiles of every
+    /// block of output channels that meets `outputs`.
+    #[inline(always)]
+    fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>) -> [[f32; XT]; CO]) {
+        conv_rows(self, tile)
+    }
+}
+
+/// [`Rows::rows`] of a convolution.
 #[inline(always)]
-fn rows_loop<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(Tile<'_>) -> [[f32; XT]; CO]) {
+fn conv_rows<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(Tile<'_>) -> [[f32; XT]; CO]) {
     let Job {
         conv,
         x,
@@ -257,89 +273,119 @@ fn rows_loop<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(T
         out,
         scratch,
     } = job;
-    let (k, inputs, plane) = (conv.k, conv.inputs, h * w);
+    let (k, plane) = (conv.k, h * w);
     let (ho, wo) = conv.output_dims(h, w);
-    let taps = inputs * k * k;
     let half = k / 2;
     let wp = match conv.stride {
         1 => padded(w, k - 1),
         _ => padded(wo, 1),
     };
     for y in 0..ho {
-        for (r, row) in scratch.chunks_exact_mut(wp).enumerate() {
-            row.fill(0.0);
-            if conv.stride == 1 {
+        if conv.stride == 1 {
+            for (r, row) in scratch.chunks_exact_mut(wp).enumerate() {
+                row.fill(0.0);
                 let (c, i) = (r / k, r % k);
                 // Input row y + i − k/2, zero outside the image (the padding).
                 if let Some(src) = (y + i).checked_sub(half).filter(|&yy| yy < h) {
                     let start = c * plane + src * w;
                     row[half..half + w].copy_from_slice(&x[start..start + w]);
                 }
-                continue;
             }
-            // Stride 2: input row 2y + i − k/2 split into its odd columns `O[x] = in[2x − 1]`
-            // (`O[0]` the left padding) and its even ones `E[x] = in[2x]`, so every tap reads
-            // whole vectors ([`tap`]).
-            let (c, i, even) = (r / (2 * k), r / 2 % k, r % 2 == 1);
-            if let Some(src) = (2 * y + i).checked_sub(half).filter(|&yy| yy < h) {
-                let line = &x[c * plane + src * w..][..w];
-                let (dst, src) = if even {
-                    (&mut row[..], line)
-                } else {
-                    (&mut row[1..], &line[1..])
-                };
-                for (d, &v) in dst.iter_mut().zip(src.iter().step_by(2)) {
-                    *d = v;
+        } else {
+            // Stride 2: input row 2y + i − k/2 split into its odd and even columns, so every
+            // tap reads whole vectors ([`tap`]).
+            for (r, halves) in scratch.chunks_exact_mut(2 * wp).enumerate() {
+                let (c, i) = (r / k, r % k);
+                let (odd, even) = halves.split_at_mut(wp);
+                match (2 * y + i).checked_sub(half).filter(|&yy| yy < h) {
+                    Some(src) => split_columns(&x[c * plane + src * w..][..w], odd, even),
+                    None => halves.fill(0.0),
                 }
             }
         }
-        let mut o = outputs.start - outputs.start % CO;
-        while o < outputs.end {
-            let block = &conv.packed[(o / BLOCK) * BLOCK * taps..][..BLOCK * taps];
-            let lane = o % BLOCK;
-            let mut x0 = 0;
-            while x0 < wo {
-                let acc = tile(Tile {
-                    rows: scratch,
-                    wp,
-                    x0,
-                    weights: &block[lane..],
-                    inputs,
-                    k,
-                    stride: conv.stride,
-                });
-                let cols = XT.min(wo - x0);
-                for (j, a) in acc.iter().enumerate() {
-                    let oc = o + j;
-                    if !outputs.contains(&oc) {
-                        continue;
-                    }
-                    let at = y * wo + x0;
-                    let dst = &mut out[(oc - outputs.start) * ho * wo + at..][..cols];
-                    let res = residual.map(|r| &r[oc * ho * wo + at..][..cols]);
-                    let b = conv.bias[oc];
-                    for (i, d) in dst.iter_mut().enumerate() {
-                        let mut v = a[i] + b;
-                        if let Some(r) = res {
-                            v += r[i];
-                        }
-                        *d = if relu { v.max(0.0) } else { v };
-                    }
+        let at = y * wo;
+        sweep(conv, (scratch, wp, [0, 1, 2]), &outputs, wo, &tile, |oc, x0, acc| {
+            let dst = &mut out[(oc - outputs.start) * ho * wo + at + x0..][..acc.len()];
+            let res = residual.map(|r| &r[oc * ho * wo + at + x0..][..acc.len()]);
+            for (i, (d, &a)) in dst.iter_mut().zip(acc).enumerate() {
+                let mut v = a;
+                if let Some(r) = res {
+                    v += r[i];
                 }
-                x0 += XT;
+                *d = if relu { v.max(0.0) } else { v };
             }
-            o += CO;
+        });
+    }
+}
+
+/// The tiles of one output row: every block of `CO` output channels that meets `outputs`,
+/// every `XT` of the `wo` columns, over `rows` (scratch rows `wp` apart, the row taps in
+/// physical rows `slots`); `store(channel, first column, values)` takes each channel's sums
+/// plus its bias.
+#[inline(always)]
+pub(crate) fn sweep<const CO: usize, const XT: usize>(
+    conv: &Conv2d<'_>,
+    (rows, wp, slots): (&[f32], usize, [usize; 3]),
+    outputs: &Range<usize>,
+    wo: usize,
+    tile: &impl Fn(Tile<'_>) -> [[f32; XT]; CO],
+    mut store: impl FnMut(usize, usize, &[f32]),
+) {
+    let taps = conv.inputs * conv.k * conv.k;
+    let mut o = outputs.start - outputs.start % CO;
+    while o < outputs.end {
+        let block = &conv.packed[(o / BLOCK) * BLOCK * taps..][..BLOCK * taps];
+        let lane = o % BLOCK;
+        let mut x0 = 0;
+        while x0 < wo {
+            let acc = tile(Tile {
+                rows,
+                wp,
+                slots,
+                x0,
+                weights: &block[lane..],
+                inputs: conv.inputs,
+                k: conv.k,
+                stride: conv.stride,
+            });
+            let cols = XT.min(wo - x0);
+            for (j, mut a) in acc.into_iter().enumerate() {
+                if let Some(&b) = conv.bias.get(o + j).filter(|_| outputs.contains(&(o + j))) {
+                    a.iter_mut().for_each(|v| *v += b);
+                    store(o + j, x0, &a[..cols]);
+                }
+            }
+            x0 += XT;
         }
+        o += CO;
+    }
+}
+
+/// `line` split into its odd columns behind a leading zero (`odd[x] = line[2x − 1]`, `odd[0]`
+/// the left padding) and its even ones (`even[x] = line[2x]`), zeros past it.
+#[inline(always)]
+pub(crate) fn split_columns(line: &[f32], odd: &mut [f32], even: &mut [f32]) {
+    let pairs = line.len() / 2;
+    odd[0] = 0.0;
+    for ((e, o), p) in even.iter_mut().zip(&mut odd[1..]).zip(line.chunks_exact(2)) {
+        *e = p[0];
+        *o = p[1];
+    }
+    even[pairs..].fill(0.0);
+    odd[pairs + 1..].fill(0.0);
+    if line.len() % 2 == 1 {
+        even[pairs] = line[line.len() - 1];
     }
 }
 
 /// One register tile's inputs: the scratch rows (`wp` apart: `k` per channel at stride 1,
-/// `2k` at stride 2), the first column, and the packed weights from the tile's first lane (a
-/// block's `[C][k][k][8]`).
+/// `2k` at stride 2, row tap `i` in the channel's `slots[i]`), the first column, and the
+/// packed weights from the tile's first lane (a block's `[C][k][k][8]`).
 #[derive(Clone, Copy)]
-struct Tile<'r> {
+pub(crate) struct Tile<'r> {
     rows: &'r [f32],
     wp: usize,
+    slots: [usize; 3],
     x0: usize,
     weights: &'r [f32],
     inputs: usize,
@@ -347,8 +393,8 @@ struct Tile<'r> {
     stride: usize,
 }
 
-/// The scratch row and column offset tap `(i, j)` of channel `c` reads from: at stride 1 row
-/// `c·K + i` from column `x + j`; at stride 2, where input column `2x + j − K/2` is wanted,
+/// The scratch row and column offset tap `(i, j)` of channel `c` reads from, its row in
+/// physical slot `i`: at stride 1 row `c·K + i` from column `x + j`; at stride 2, where input column `2x + j − K/2` is wanted,
 /// the odd half (`O[x] = in[2x − 1]`) or the even half (`E[x] = in[2x]`) of that row.
 #[inline(always)]
 fn tap<const K: usize, const S: usize>(c: usize, i: usize, j: usize) -> (usize, usize) {
@@ -369,7 +415,7 @@ fn tile<const CO: usize, const XT: usize, const K: usize, const S: usize>(t: Til
     for c in 0..t.inputs {
         for i in 0..K {
             for j in 0..K {
-                let (r, off) = tap::<K, S>(c, i, j);
+                let (r, off) = tap::<K, S>(c, t.slots[i], j);
                 let Ok(xs) = <&[f32; XT]>::try_from(&t.rows[r * t.wp + t.x0 + off..][..XT]) else {
                     continue;
                 };
@@ -386,7 +432,7 @@ fn tile<const CO: usize, const XT: usize, const K: usize, const S: usize>(t: Til
 /// The portable tile (4 × 16) for `t`'s kernel side and stride.
 #[cfg_attr(target_arch = "aarch64", allow(dead_code))]
 #[inline(always)]
-fn portable(t: Tile<'_>) -> [[f32; 16]; 4] {
+pub(crate) fn portable(t: Tile<'_>) -> [[f32; 16]; 4] {
     match (t.k, t.stride) {
         (1, 1) => tile::<4, 16, 1, 1>(t),
         (1, _) => tile::<4, 16, 1, 2>(t),
@@ -409,7 +455,7 @@ macro_rules! simd_tile {
                 let wc = &t.weights[c * K * K * BLOCK..][..(K * K - 1) * BLOCK + $co];
                 for i in 0..K {
                     for j in 0..K {
-                        let (r, off) = tap::<K, S>(c, i, j);
+                        let (r, off) = tap::<K, S>(c, t.slots[i], j);
                         let xs = &t.rows[r * t.wp + t.x0 + off..][..$lanes * $vecs];
                         let mut x: [$v; $vecs] = [$zero; $vecs];
                         for (v, xv) in x.iter_mut().enumerate() {
@@ -437,8 +483,8 @@ macro_rules! simd_tile {
         }
 
         #[target_feature(enable = $feat)]
-        pub(super) fn $rows(job: Job<'_, '_>) {
-            rows_loop::<$co, { $lanes * $vecs }>(job, |t| match (t.k, t.stride) {
+        pub(super) fn $rows(job: impl Rows) {
+            job.rows::<$co, { $lanes * $vecs }>(|t| match (t.k, t.stride) {
                 (1, 1) => $tile::<1, 1>(t),
                 (1, _) => $tile::<1, 2>(t),
                 (_, 1) => $tile::<3, 1>(t),
@@ -452,7 +498,7 @@ macro_rules! simd_tile {
 #[cfg(all(any(test, feature = "std"), target_arch = "x86_64"))]
 #[allow(unsafe_code)]
 mod x86 {
-    use super::{rows_loop, tap, Job, Tile, BLOCK};
+    use super::{tap, Rows, Tile, BLOCK};
     use core::arch::x86_64::*;
 
     simd_tile!(
@@ -490,7 +536,7 @@ mod x86 {
 #[cfg(target_arch = "aarch64")]
 #[allow(unsafe_code)]
 mod arm {
-    use super::{rows_loop, tap, Job, Tile, BLOCK};
+    use super::{tap, Rows, Tile, BLOCK};
     use core::arch::aarch64::*;
 
     /// `w·x + acc`, one rounding.
@@ -672,7 +718,7 @@ mod tests {
                 out: &mut reference,
                 scratch: &mut scratch,
             };
-            rows_loop::<4, 16>(job, portable);
+            job.rows::<4, 16>(portable);
             assert!(
                 fast.iter().zip(&reference).all(|(a, b)| a.to_bits() == b.to_bits()),
                 "k = {k}"

@@ -45,14 +45,14 @@
 //! ```
 //!
 //! Modules follow the paper's concepts: [`schedule`], [`twohot`], [`filter`], [`ddim`],
-//! [`renewal`], [`integrate`], [`regress`], [`down`], [`head`], [`pointwise`], [`conv2d`], [`upsample`], [`volume`], [`noise`], [`metrics`], and the loop
+//! [`renewal`], [`integrate`], [`regress`], [`conv3d`], [`head`], [`pointwise`], [`conv2d`], [`upsample`], [`volume`], [`noise`], [`metrics`], and the loop
 //! in [`sampler`], configured by [`config`].
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
 
 pub mod config;
 pub mod conv2d;
+pub mod conv3d;
 pub mod ddim;
-pub mod down;
 pub mod error;
 pub mod filter;
 pub mod grid;
@@ -73,7 +73,7 @@ pub mod workspace;
 
 pub use config::{Config, EpsFrom, Preset, Start};
 pub use conv2d::Conv2d;
-pub use down::Down;
+pub use conv3d::Conv3d;
 pub use error::{Error, SampleError};
 pub use filter::TimeBias;
 pub use grid::{Grid, Map, Pixels, DOWNSAMPLE};

@@ -150,7 +150,7 @@ pub(crate) enum FirstLayer {
     /// A 1×1×1 convolution, `dv_core::pointwise`: tract packs the whole f32 volume into its
     /// matrix-panel layout for it (59 MB and 55 ms at 640×480 for a 28 ms product).
     Pointwise,
-    /// A stride-2 3×3×3 convolution with zero padding 1, `dv_core::down`: in tract it needs
+    /// A stride-2 3×3×3 convolution with zero padding 1, `dv_core::conv3d`: in tract it needs
     /// the f32 volume, `V ⊙ W` and a padded copy (63 MB), ~90 ms a pass at 640×480.
     Down,
 }
@@ -162,15 +162,53 @@ pub(crate) enum FirstLayer {
 pub(crate) struct PeeledInput {
     /// The kernel that computes it.
     pub(crate) layer: FirstLayer,
-    /// `[O][C]` (pointwise) or `[O][C][3][3][3]` (down).
+    /// `[O][C]` (pointwise), or `[O][C][3][3][3]` as `dv_core::Conv3d::pack` packs them.
     pub(crate) weights: Vec<f32>,
     /// `[O]`.
     pub(crate) bias: Vec<f32>,
     /// Whether it takes `V ⊙ W` (the graph's product of its two inputs) rather than `V`.
     pub(crate) filtered: bool,
     /// The new input's shape (`[1, O, L', h', w']`, or `[1, O, L·h·w]` for a matrix-product
-    /// pointwise layer of a decluttered NNEF graph).
+    /// pointwise layer of a decluttered NNEF graph): the last stage's output.
     pub(crate) shape: Vec<usize>,
+    /// A ReLU fused into the layer's write (strided layers: the ReLU was its only use).
+    pub(crate) relu: bool,
+    /// The stride-1 3×3×3 convolutions peeled with a strided layer, each the only use of the
+    /// output before it, in order.
+    pub(crate) then: Vec<Stage>,
+}
+
+/// A stride-1 3×3×3 convolution (zero padding 1) of the f32 output before it, run in
+/// `dv_core::conv3d`: tract runs it as a matrix product over a lazily built im2col matrix.
+#[derive(Debug, Clone)]
+pub(crate) struct Stage {
+    /// `[O][C][3][3][3]` as `dv_core::Conv3d::pack` packs them.
+    pub(crate) weights: Vec<f32>,
+    /// `[O]`.
+    pub(crate) bias: Vec<f32>,
+    /// A ReLU fused into its write.
+    pub(crate) relu: bool,
+}
+
+impl Stage {
+    /// The `dv-core` view of it.
+    pub(crate) fn conv(&self) -> std::result::Result<dv_core::Conv3d<'_>, dv_core::Error> {
+        conv3d(&self.weights, &self.bias)
+    }
+}
+
+/// The `dv-core` 3×3×3 convolution (stride 1) over packed weights, its input channels read off
+/// their length.
+fn conv3d<'a>(packed: &'a [f32], bias: &'a [f32]) -> std::result::Result<dv_core::Conv3d<'a>, dv_core::Error> {
+    let per_input = dv_core::Conv3d::packed_len(1, bias.len()).max(1);
+    dv_core::Conv3d::new(packed, bias, packed.len() / per_input)
+}
+
+/// `weights` (`[O][C][3][3][3]`) packed for `dv_core::Conv3d`.
+fn packed3d(weights: &[f32], c: usize, o: usize) -> Option<Vec<f32>> {
+    let mut packed = vec![0.0; dv_core::Conv3d::packed_len(c, o)];
+    dv_core::Conv3d::pack(weights, c, o, &mut packed).ok()?;
+    Some(packed)
 }
 
 /// What feeds one input of a plan.
@@ -196,16 +234,70 @@ impl PeeledInput {
     }
 
     /// The `dv-core` strided view of it.
-    pub(crate) fn down(&self) -> std::result::Result<dv_core::Down<'_>, dv_core::Error> {
-        dv_core::Down::new(&self.weights, &self.bias)
+    pub(crate) fn down(&self) -> std::result::Result<dv_core::Conv3d<'_>, dv_core::Error> {
+        conv3d(&self.weights, &self.bias)?.with_stride(2)
     }
 
     /// Checks the weights once at plan time.
     fn check(&self) -> std::result::Result<(), dv_core::Error> {
         match self.layer {
-            FirstLayer::Pointwise => self.pointwise().map(drop),
-            FirstLayer::Down => self.down().map(drop),
+            FirstLayer::Pointwise => self.pointwise().map(drop)?,
+            FirstLayer::Down => self.down().map(drop)?,
         }
+        self.then.iter().try_for_each(|s| s.conv().map(drop))
+    }
+
+    /// Extends a strided layer whose output is `out` over what only it feeds: its ReLU, then
+    /// while the value's only use is one, a stride-1 3×3×3 convolution (dilation and groups 1,
+    /// constant weights and bias, same shape out) and its ReLU. Returns where it now ends.
+    fn extend(&mut self, model: &TypedModel, mut out: OutletId) -> Option<OutletId> {
+        // The only use of `o`, past no-op casts (decluttered NNEF graphs have them).
+        let only = |mut o: OutletId| loop {
+            let [inlet] = model.outlet_successors(o) else {
+                return None;
+            };
+            let node = model.node(inlet.node);
+            if before_casts(model, OutletId::new(node.id, 0)) != o {
+                return Some((node, inlet.slot));
+            }
+            o = OutletId::new(node.id, 0);
+        };
+        let relu_after = |o: OutletId| {
+            only(o)
+                .map(|(n, _)| OutletId::new(n.id, 0))
+                .filter(|&r| relu_of(model, r) == Some(o))
+        };
+        out = relu_after(out)?;
+        self.relu = true;
+        while let Some((node, 0)) = only(out) {
+            let Some(conv) = plain_conv(node, 3, 3, 1, 1) else {
+                break;
+            };
+            let (o, c) = (conv.pool_spec.output_channels, conv.pool_spec.input_channels);
+            let (weights, bias) = (const_f32(model, node.inputs[1])?, const_f32(model, node.inputs[2])?);
+            let next = OutletId::new(node.id, 0);
+            let shape = f32_shape(model, next)?;
+            let dims = f32_shape(model, out)?;
+            if weights.len() != o * c * 27
+                || bias.len() != o
+                || dims.len() != 5
+                || shape[..] != [&[1, o], &dims[2..]].concat()[..]
+            {
+                break;
+            }
+            let relu = relu_after(next);
+            self.then.push(Stage {
+                weights: packed3d(&weights, c, o)?,
+                bias,
+                relu: relu.is_some(),
+            });
+            self.shape = shape;
+            out = relu.unwrap_or(next);
+            if relu.is_none() {
+                break;
+            }
+        }
+        Some(out)
     }
 
     /// Replaces, while it finds one, an f32 convolution `dv-core` can compute whose data is
@@ -236,8 +328,16 @@ impl PeeledInput {
                         .map(|(p, out)| (p, node.id, out))
                 })
             });
-            let Some((peeled, first, out)) = found else { break };
+            let Some((mut peeled, first, mut out)) = found else {
+                break;
+            };
             peeled_nodes.push(first);
+            if peeled.layer == FirstLayer::Down {
+                let mut longer = peeled.clone();
+                if let Some(end) = longer.extend(model, out) {
+                    (peeled, out) = (longer, end);
+                }
+            }
             let fact = model.outlet_fact(out)?.clone();
             let successors = model.outlet_successors(out).to_vec();
             let name = format!("{}.dv_core", model.node(out.node).name);
@@ -263,10 +363,13 @@ impl PeeledInput {
         } else {
             1
         };
-        let (weights, bias) = (const_f32(model, node.inputs[1])?, const_f32(model, node.inputs[2])?);
+        let (mut weights, bias) = (const_f32(model, node.inputs[1])?, const_f32(model, node.inputs[2])?);
         let out = OutletId::new(node.id, 0);
         let shape = f32_shape(model, out)?;
         let ok = weights.len() == o * c * taps && bias.len() == o && shape.len() == 5 && shape[..2] == [1, o];
+        if ok && layer == FirstLayer::Down {
+            weights = packed3d(&weights, c, o)?;
+        }
         ok.then_some((
             PeeledInput {
                 layer,
@@ -274,6 +377,8 @@ impl PeeledInput {
                 bias,
                 filtered,
                 shape,
+                relu: false,
+                then: vec![],
             },
             out,
         ))
@@ -330,6 +435,8 @@ impl PeeledInput {
                 bias,
                 filtered,
                 shape,
+                relu: false,
+                then: vec![],
             },
             out,
         ))
@@ -1341,7 +1448,7 @@ mod tests {
     fn peeled_plans_take_no_volume_and_end_at_the_phases_onnx_and_nnef() {
         for dir in ["bundle", "bundle-nnef"] {
             for (p, filtered) in planned(dir, true).into_iter().zip([false, true]) {
-                // Only the strided conv's output feeds the plan; the skip conv runs in the top.
+                // Only the strided convs' output feeds the plan; the skip conv runs in the top.
                 let [Feed::Layer(down)] = &p.feeds[..] else {
                     panic!("{dir}: {} feeds", p.feeds.len())
                 };
@@ -1350,6 +1457,10 @@ mod tests {
                     (FirstLayer::Down, filtered, 16)
                 );
                 assert_eq!(down.shape, [1, 16, 24, 16, 40], "{dir}");
+                // The stride-1 conv behind it (its ReLU's only use) comes with it, ReLUs fused.
+                let relus: Vec<bool> = down.then.iter().map(|s| s.relu).collect();
+                assert_eq!((down.relu, &relus[..]), (true, &[true][..]), "{dir}");
+                assert_eq!(down.then[0].bias.len(), 16, "{dir}");
                 let tail = p.tail.as_ref().expect("top peeled");
                 assert_eq!((tail.skip.layer, tail.skip.filtered), (FirstLayer::Pointwise, filtered));
                 assert_eq!(tail.phases, [1, 64, 24, 16, 40], "{dir}");
@@ -1427,6 +1538,8 @@ mod tests {
             bias: vec![0.0],
             filtered: false,
             shape: vec![1, 1, 4, 4, 4],
+            relu: false,
+            then: vec![],
         };
         Ok((m, vec![Feed::Input(0), Feed::Layer(layer)]))
     }

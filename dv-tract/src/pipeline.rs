@@ -47,8 +47,8 @@ pub struct Options {
     pub threads: usize,
     /// Leave every layer of the aggregator graphs in tract: a trailing one-channel 3×3×3
     /// convolution is otherwise run by `dv_core::head`, a 1×1×1 convolution of the volume by
-    /// `dv_core::pointwise` and a stride-2 3×3×3 one by `dv_core::down` (same result within
-    /// f32 rounding; for comparisons).
+    /// `dv_core::pointwise` and a stride-2 3×3×3 one (with the stride-1 ones behind it) by
+    /// `dv_core::conv3d` (same result within f32 rounding; for comparisons).
     pub layers_in_graph: bool,
     /// Keep peak RSS near the live heap: [`Pipeline::new`] has the C heap map blocks of 32 MB
     /// and more straight from the OS ([`crate::alloc::map_large_blocks`], process-wide) and
@@ -107,8 +107,8 @@ pub struct Timings {
     /// All aggregator skip convolutions run in `dv_core::pointwise` (part of `base` and
     /// `passes`).
     pub pointwise: Duration,
-    /// All aggregator first strided convolutions run in `dv_core::down` (part of `base` and
-    /// `passes`).
+    /// All aggregator first strided convolutions, and the stride-1 ones peeled with them, run
+    /// in `dv_core::conv3d` (part of `base` and `passes`).
     pub down: Duration,
     /// The whole sampler (graph runs included).
     pub sampler: Duration,
@@ -234,35 +234,65 @@ impl Graphs<'_> {
             .collect()
     }
 
-    /// A peeled layer's output, in bands of output channels (one per thread; bit-identical to
-    /// one band).
+    /// A peeled layer's output (through the stride-1 convolutions peeled with it), in bands
+    /// of output channels (one per thread; bit-identical to one band).
     fn layer(&mut self, p: &PeeledInput, v: &VolumeView<'_>, w: Option<&[f32]>) -> Result<Tensor> {
         let t0 = Instant::now();
-        let bad = |e| Error::Input(format!("a peeled layer's output: {e}"));
-        let mut t = Tensor::zero::<f32>(&p.shape).map_err(bad)?;
         let filter = if p.filtered { w } else { None };
-        let mut view = t.try_as_plain_ram_mut().map_err(bad)?;
-        let out = view.as_slice_mut::<f32>().map_err(bad)?;
-        let per_output = out.len() / p.bias.len().max(1);
-        let scratch = match p.layer {
-            FirstLayer::Pointwise => dv_core::Pointwise::scratch_len(v),
-            FirstLayer::Down => dv_core::Down::scratch_len(v),
+        let mut shape = p.shape.clone();
+        if let Some(s) = shape.get_mut(1).filter(|_| !p.then.is_empty()) {
+            *s = p.bias.len();
+        }
+        let mut t = match p.layer {
+            FirstLayer::Pointwise => {
+                let k = p.pointwise()?;
+                let scratch = dv_core::Pointwise::scratch_len(v);
+                self.bands(&shape, scratch, |ch, out, sc| k.run(v, filter, ch, out, sc))?
+            }
+            FirstLayer::Down => {
+                let k = p.down()?;
+                self.bands(&shape, k.scratch_len(v), |ch, out, sc| {
+                    k.run(v, filter, p.relu, ch, out, sc)
+                })?
+            }
         };
-        let r = in_bands(
-            self.threads,
-            out,
-            per_output,
-            scratch,
-            |channels, out, scratch| match p.layer {
-                FirstLayer::Pointwise => p.pointwise()?.run(v, filter, channels, out, scratch),
-                FirstLayer::Down => p.down()?.run(v, filter, channels, out, scratch),
-            },
-        );
-        r?;
+        for stage in &p.then {
+            let k = stage.conv()?;
+            let [_, c, l, h, w] = shape[..] else {
+                return Err(dv_core::Error::Dimensions("a peeled 3-D layer's output is 5-D").into());
+            };
+            let bad = |e| Error::Input(format!("a peeled layer's output: {e}"));
+            shape[1] = stage.bias.len();
+            let next = {
+                let view = t.try_as_plain_ram().map_err(bad)?;
+                let x = VolumeView::new(VolumeData::F32(view.as_slice::<f32>().map_err(bad)?), c, l, h, w)?;
+                self.bands(&shape, k.scratch_len(&x), |ch, out, sc| {
+                    k.run(&x, None, stage.relu, ch, out, sc)
+                })?
+            };
+            t = next;
+        }
         *match p.layer {
             FirstLayer::Pointwise => &mut self.pointwise_time,
             FirstLayer::Down => &mut self.down_time,
         } += t0.elapsed();
+        Ok(t)
+    }
+
+    /// A tensor of `shape` (`[1, O, …]`) computed by `f` in bands of its `O` channels, `f`
+    /// given `scratch` f32s.
+    fn bands<F>(&self, shape: &[usize], scratch: usize, f: F) -> Result<Tensor>
+    where
+        F: Fn(std::ops::Range<usize>, &mut [f32], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
+    {
+        let bad = |e| Error::Input(format!("a peeled layer's output: {e}"));
+        let mut t = Tensor::zero::<f32>(shape).map_err(bad)?;
+        {
+            let mut view = t.try_as_plain_ram_mut().map_err(bad)?;
+            let out = view.as_slice_mut::<f32>().map_err(bad)?;
+            let per_output = out.len() / shape.get(1).copied().unwrap_or(1).max(1);
+            in_bands(self.threads, out, per_output, scratch, f)?;
+        }
         Ok(t)
     }
 
