@@ -384,7 +384,7 @@ mod tests {
         let v = VolumeView::new(VolumeData::F32(&data), 2, 2, 3, 4).unwrap();
         let mut scratch = vec![0.0f32; down.scratch_len(&v)];
         let mut out = [0.0f32; 4];
-        let mut run = |o: Range<usize>, f: Option<&[f32]>, out: &mut [f32], scratch: &mut [f32]| {
+        let run = |o: Range<usize>, f: Option<&[f32]>, out: &mut [f32], scratch: &mut [f32]| {
             down.run(&v, f, false, o, out, scratch)
         };
         assert!(matches!(
