@@ -1,6 +1,6 @@
 //! The aggregators' last convolution runs in `dv_core::head` when a plan ends in one (the
 //! shipped bundle's f32 and f16 plans), and their convolutions of the volume (1×1×1 and
-//! stride-2 3×3×3) in `dv_core::pointwise` and `dv_core::down` when they are f32 ones (f32
+//! stride-2 3×3×3) in `dv_core::pointwise` and `dv_core::conv3d` when they are f32 ones (f32
 //! plans); in tract otherwise (the int8 graphs' layers are quantised) or when asked to
 //! (`Options::layers_in_graph`). Both ways give the same disparity within rounding.
 
