@@ -107,13 +107,16 @@ crate::simd::avx2_dispatch!(
 
 /// Columns computed together, their sums kept in registers across all `27·C` taps.
 const CHUNK: usize = 32;
+/// Output rows computed together: independent chains of additions (one chunk's sums per row)
+/// keep the adder busy where one row's chain would wait on each addition's latency.
+const ROWS: usize = 4;
 
-/// One output row at a time. Every value is the bias plus, in order of channel, depth tap,
-/// row tap and column tap, the products whose input lies inside the volume (zero padding:
-/// skipping a tap adds exactly the zero a padded input would). Interior columns go
-/// [`CHUNK`] at a time (the last chunk overlaps the one before rather than leaving a
-/// remainder: recomputing a value gives the same bits); the two edge columns, and rows too
-/// narrow for a chunk, go one value at a time.
+/// One plane's output rows, [`ROWS`] at a time. Every value is the bias plus, in order of
+/// channel, depth tap, row tap and column tap, the products whose input lies inside the
+/// volume (zero padding: skipping a tap adds exactly the zero a padded input would). Interior
+/// columns go [`CHUNK`] at a time (the last chunk overlaps the one before rather than leaving
+/// a remainder: recomputing a value gives the same bits); the two edge columns, and rows too
+/// narrow for a chunk, go one value at a time. Grouping rows changes no value's order.
 #[inline(always)]
 fn planes_loop(job: Job<'_>) {
     let Job {
@@ -131,57 +134,108 @@ fn planes_loop(job: Job<'_>) {
         Some((c * levels + z) * plane + r * cols)
     };
     for (l, out_plane) in planes.zip(out.chunks_exact_mut(plane)) {
-        for (y, out_row) in out_plane.chunks_exact_mut(cols).enumerate() {
-            let chunked = cols >= CHUNK + 2;
-            if chunked {
-                let last = cols - 1 - CHUNK;
-                let mut i = 1;
-                loop {
-                    let mut acc = [head.bias; CHUNK];
-                    for (c, kernel) in head.weights.chunks_exact(TAPS).enumerate() {
-                        for (t, k) in kernel.chunks_exact(3).enumerate() {
-                            let Some(start) = row_start(c, l, y, t / 3, t % 3) else {
-                                continue;
-                            };
-                            let src = &x[start + i - 1..start + i + CHUNK + 1];
-                            let (k0, k1, k2) = (k[0], k[1], k[2]);
-                            for (j, a) in acc.iter_mut().enumerate() {
-                                *a = *a + k0 * src[j] + k1 * src[j + 1] + k2 * src[j + 2];
-                            }
-                        }
-                    }
-                    out_row[i..i + CHUNK].copy_from_slice(&acc);
-                    if i == last {
-                        break;
-                    }
-                    i = (i + CHUNK).min(last);
+        let mut y0 = 0;
+        while y0 < rows {
+            let n = if rows - y0 >= ROWS { ROWS } else { 1 };
+            if cols >= CHUNK + 2 {
+                let dst = &mut out_plane[y0 * cols..(y0 + n) * cols];
+                if n == ROWS {
+                    row_chunks::<ROWS>(head, x, cols, dst, |c, y, dz, dy| row_start(c, l, y0 + y, dz, dy));
+                } else {
+                    row_chunks::<1>(head, x, cols, dst, |c, y, dz, dy| row_start(c, l, y0 + y, dz, dy));
                 }
             }
-            let point = |i: usize| {
-                let mut a = head.bias;
-                for (c, kernel) in head.weights.chunks_exact(TAPS).enumerate() {
-                    for (t, k) in kernel.chunks_exact(3).enumerate() {
-                        let Some(start) = row_start(c, l, y, t / 3, t % 3) else {
-                            continue;
-                        };
-                        for (dx, k) in k.iter().enumerate() {
-                            if let Some(q) = (i + dx).checked_sub(1).filter(|&q| q < cols) {
-                                a += k * x[start + q];
-                            }
+            for (y, out_row) in out_plane[y0 * cols..(y0 + n) * cols].chunks_exact_mut(cols).enumerate() {
+                if cols >= CHUNK + 2 {
+                    // Both edge columns in one pass over the taps, each tap's two columns
+                    // inside the row in order (`point`'s sums, without its per-tap tests).
+                    let (mut first, mut last) = (head.bias, head.bias);
+                    for (c, kernel) in head.weights.chunks_exact(TAPS).enumerate() {
+                        for (t, k) in kernel.chunks_exact(3).enumerate() {
+                            let Some(s) = row_start(c, l, y0 + y, t / 3, t % 3) else {
+                                continue;
+                            };
+                            let (a, b) = (&x[s..s + 2], &x[s + cols - 2..s + cols]);
+                            first = first + k[1] * a[0] + k[2] * a[1];
+                            last = last + k[0] * b[0] + k[1] * b[1];
                         }
                     }
+                    (out_row[0], out_row[cols - 1]) = (first, last);
+                } else {
+                    for (i, o) in out_row.iter_mut().enumerate() {
+                        *o = value(head, x, (levels, rows, cols), (l, y0 + y, i));
+                    }
                 }
-                a
+            }
+            y0 += n;
+        }
+    }
+}
+
+/// Output value `(l, y, i)` on its own, each tap's products added one at a time in the
+/// order every other path keeps (the reference for narrow rows and for the tests).
+#[inline(always)]
+fn value(
+    head: Head<'_>,
+    x: &[f32],
+    (levels, rows, cols): (usize, usize, usize),
+    (l, y, i): (usize, usize, usize),
+) -> f32 {
+    let mut a = head.bias;
+    for (c, kernel) in head.weights.chunks_exact(TAPS).enumerate() {
+        for (t, k) in kernel.chunks_exact(3).enumerate() {
+            let z = (l + t / 3).checked_sub(1).filter(|&z| z < levels);
+            let r = (y + t % 3).checked_sub(1).filter(|&r| r < rows);
+            let (Some(z), Some(r)) = (z, r) else {
+                continue;
             };
-            if chunked {
-                out_row[0] = point(0);
-                out_row[cols - 1] = point(cols - 1);
-            } else {
-                for (i, o) in out_row.iter_mut().enumerate() {
-                    *o = point(i);
+            let start = ((c * levels + z) * rows + r) * cols;
+            for (dx, k) in k.iter().enumerate() {
+                if let Some(q) = (i + dx).checked_sub(1).filter(|&q| q < cols) {
+                    a += k * x[start + q];
                 }
             }
         }
+    }
+    a
+}
+
+/// The interior columns of `R` output rows (`dst`, `R·cols` values), [`CHUNK`] at a time;
+/// `start(c, y, dz, dy)` is where the input row of channel `c` that row `y`'s taps `dz, dy`
+/// read begins, or `None` off the volume.
+#[inline(always)]
+fn row_chunks<const R: usize>(
+    head: Head<'_>,
+    x: &[f32],
+    cols: usize,
+    dst: &mut [f32],
+    start: impl Fn(usize, usize, usize, usize) -> Option<usize>,
+) {
+    let last = cols - 1 - CHUNK;
+    let mut i = 1;
+    loop {
+        let mut acc = [[head.bias; CHUNK]; R];
+        for (c, kernel) in head.weights.chunks_exact(TAPS).enumerate() {
+            for (t, k) in kernel.chunks_exact(3).enumerate() {
+                let (k0, k1, k2) = (k[0], k[1], k[2]);
+                for (y, acc) in acc.iter_mut().enumerate() {
+                    let Some(s) = start(c, y, t / 3, t % 3) else {
+                        continue;
+                    };
+                    let src = &x[s + i - 1..s + i + CHUNK + 1];
+                    for (j, a) in acc.iter_mut().enumerate() {
+                        *a = *a + k0 * src[j] + k1 * src[j + 1] + k2 * src[j + 2];
+                    }
+                }
+            }
+        }
+        for (row, acc) in dst.chunks_exact_mut(cols).zip(&acc) {
+            row[i..i + CHUNK].copy_from_slice(acc);
+        }
+        if i == last {
+            break;
+        }
+        i = (i + CHUNK).min(last);
     }
 }
 
@@ -234,6 +288,46 @@ mod tests {
             for (i, (a, b)) in out.iter().zip(naive(&x, &w, 0.25, dims)).enumerate() {
                 // 27·C products of |·| ≤ 0.25: f32 summation error well under 1e-5.
                 assert!((f64::from(*a) - b).abs() < 1e-5, "{c} {dims:?} [{i}] {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn every_path_gives_the_one_value_forms_bits() {
+        // Wide rows (chunks, edges) with row groups and a remainder row; narrow rows.
+        for &(c, dims) in &[(3, (3, 6, 70)), (2, (2, 5, 33)), (8, (4, 9, 40))] {
+            let (l, r, q) = dims;
+            let x = lcg(7, c * l * r * q);
+            let w = lcg(8, c * 27);
+            let head = Head::new(&w, -0.2).unwrap();
+            let mut out = vec![0.0f32; l * r * q];
+            head.run(&x, dims, 0..l, &mut out).unwrap();
+            for (n, &got) in out.iter().enumerate() {
+                let want = value(head, &x, dims, (n / (r * q), n / q % r, n % q));
+                assert_eq!(got.to_bits(), want.to_bits(), "{c} {dims:?} [{n}]");
+            }
+        }
+    }
+
+    #[test]
+    fn row_groups_give_one_rows_bits() {
+        let (c, levels, rows, cols) = (3, 4, 6, 70);
+        let x = lcg(5, c * levels * rows * cols);
+        let w = lcg(6, c * 27);
+        let head = Head::new(&w, 0.3).unwrap();
+        let plane = rows * cols;
+        let start = |l: usize, y: usize, c: usize, dz: usize, dy: usize| {
+            let z = (l + dz).checked_sub(1).filter(|&z| z < levels)?;
+            let r = (y + dy).checked_sub(1).filter(|&r| r < rows)?;
+            Some((c * levels + z) * plane + r * cols)
+        };
+        for (l, y0) in [(0, 0), (1, 1), (3, 2)] {
+            let mut grouped = vec![0.0f32; ROWS * cols];
+            row_chunks::<ROWS>(head, &x, cols, &mut grouped, |c, y, dz, dy| start(l, y0 + y, c, dz, dy));
+            for (y, want) in grouped.chunks_exact(cols).enumerate() {
+                let mut one = vec![0.0f32; cols];
+                row_chunks::<1>(head, &x, cols, &mut one, |c, _, dz, dy| start(l, y0 + y, c, dz, dy));
+                assert_eq!(one[1..cols - 1], want[1..cols - 1], "plane {l} row {}", y0 + y);
             }
         }
     }
