@@ -256,65 +256,59 @@ impl Rows for Job<'_, '_> {
     /// block of output channels that meets `outputs`.
     #[inline(always)]
     fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>) -> [[f32; XT]; CO]) {
-        conv_rows(self, tile)
-    }
-}
-
-/// [`Rows::rows`] of a convolution.
-#[inline(always)]
-fn conv_rows<const CO: usize, const XT: usize>(job: Job<'_, '_>, tile: impl Fn(Tile<'_>) -> [[f32; XT]; CO]) {
-    let Job {
-        conv,
-        x,
-        dims: (h, w),
-        residual,
-        relu,
-        outputs,
-        out,
-        scratch,
-    } = job;
-    let (k, plane) = (conv.k, h * w);
-    let (ho, wo) = conv.output_dims(h, w);
-    let half = k / 2;
-    let wp = match conv.stride {
-        1 => padded(w, k - 1),
-        _ => padded(wo, 1),
-    };
-    for y in 0..ho {
-        if conv.stride == 1 {
-            for (r, row) in scratch.chunks_exact_mut(wp).enumerate() {
-                row.fill(0.0);
-                let (c, i) = (r / k, r % k);
-                // Input row y + i − k/2, zero outside the image (the padding).
-                if let Some(src) = (y + i).checked_sub(half).filter(|&yy| yy < h) {
-                    let start = c * plane + src * w;
-                    row[half..half + w].copy_from_slice(&x[start..start + w]);
+        let Job {
+            conv,
+            x,
+            dims: (h, w),
+            residual,
+            relu,
+            outputs,
+            out,
+            scratch,
+        } = self;
+        let (k, plane) = (conv.k, h * w);
+        let (ho, wo) = conv.output_dims(h, w);
+        let half = k / 2;
+        let wp = match conv.stride {
+            1 => padded(w, k - 1),
+            _ => padded(wo, 1),
+        };
+        for y in 0..ho {
+            if conv.stride == 1 {
+                for (r, row) in scratch.chunks_exact_mut(wp).enumerate() {
+                    row.fill(0.0);
+                    let (c, i) = (r / k, r % k);
+                    // Input row y + i − k/2, zero outside the image (the padding).
+                    if let Some(src) = (y + i).checked_sub(half).filter(|&yy| yy < h) {
+                        let start = c * plane + src * w;
+                        row[half..half + w].copy_from_slice(&x[start..start + w]);
+                    }
+                }
+            } else {
+                // Stride 2: input row 2y + i − k/2 split into its odd and even columns, so every
+                // tap reads whole vectors ([`tap`]).
+                for (r, halves) in scratch.chunks_exact_mut(2 * wp).enumerate() {
+                    let (c, i) = (r / k, r % k);
+                    let (odd, even) = halves.split_at_mut(wp);
+                    match (2 * y + i).checked_sub(half).filter(|&yy| yy < h) {
+                        Some(src) => split_columns(&x[c * plane + src * w..][..w], odd, even),
+                        None => halves.fill(0.0),
+                    }
                 }
             }
-        } else {
-            // Stride 2: input row 2y + i − k/2 split into its odd and even columns, so every
-            // tap reads whole vectors ([`tap`]).
-            for (r, halves) in scratch.chunks_exact_mut(2 * wp).enumerate() {
-                let (c, i) = (r / k, r % k);
-                let (odd, even) = halves.split_at_mut(wp);
-                match (2 * y + i).checked_sub(half).filter(|&yy| yy < h) {
-                    Some(src) => split_columns(&x[c * plane + src * w..][..w], odd, even),
-                    None => halves.fill(0.0),
+            let at = y * wo;
+            sweep(conv, (scratch, wp, [0, 1, 2]), &outputs, wo, &tile, |oc, x0, acc| {
+                let dst = &mut out[(oc - outputs.start) * ho * wo + at + x0..][..acc.len()];
+                let res = residual.map(|r| &r[oc * ho * wo + at + x0..][..acc.len()]);
+                for (i, (d, &a)) in dst.iter_mut().zip(acc).enumerate() {
+                    let mut v = a;
+                    if let Some(r) = res {
+                        v += r[i];
+                    }
+                    *d = if relu { v.max(0.0) } else { v };
                 }
-            }
+            });
         }
-        let at = y * wo;
-        sweep(conv, (scratch, wp, [0, 1, 2]), &outputs, wo, &tile, |oc, x0, acc| {
-            let dst = &mut out[(oc - outputs.start) * ho * wo + at + x0..][..acc.len()];
-            let res = residual.map(|r| &r[oc * ho * wo + at + x0..][..acc.len()]);
-            for (i, (d, &a)) in dst.iter_mut().zip(acc).enumerate() {
-                let mut v = a;
-                if let Some(r) = res {
-                    v += r[i];
-                }
-                *d = if relu { v.max(0.0) } else { v };
-            }
-        });
     }
 }
 

@@ -249,7 +249,8 @@ impl PeeledInput {
 
     /// Extends a strided layer whose output is `out` over what only it feeds: its ReLU, then
     /// while the value's only use is one, a stride-1 3×3×3 convolution (dilation and groups 1,
-    /// constant weights and bias, same shape out) and its ReLU. Returns where it now ends.
+    /// constant weights and bias, same shape out) and its ReLU. Returns where it now ends;
+    /// `None` (and `self` unchanged) when no ReLU follows.
     fn extend(&mut self, model: &TypedModel, mut out: OutletId) -> Option<OutletId> {
         // The only use of `o`, past no-op casts (decluttered NNEF graphs have them).
         let only = |mut o: OutletId| loop {
@@ -274,10 +275,16 @@ impl PeeledInput {
                 break;
             };
             let (o, c) = (conv.pool_spec.output_channels, conv.pool_spec.input_channels);
-            let (weights, bias) = (const_f32(model, node.inputs[1])?, const_f32(model, node.inputs[2])?);
             let next = OutletId::new(node.id, 0);
-            let shape = f32_shape(model, next)?;
-            let dims = f32_shape(model, out)?;
+            // Anything unexpected ends the chain here, at a value the stages so far compute.
+            let (Some(weights), Some(bias), Some(shape), Some(dims)) = (
+                const_f32(model, node.inputs[1]),
+                const_f32(model, node.inputs[2]),
+                f32_shape(model, next),
+                f32_shape(model, out),
+            ) else {
+                break;
+            };
             if weights.len() != o * c * 27
                 || bias.len() != o
                 || dims.len() != 5
@@ -285,9 +292,12 @@ impl PeeledInput {
             {
                 break;
             }
+            let Some(weights) = packed3d(&weights, c, o) else {
+                break;
+            };
             let relu = relu_after(next);
             self.then.push(Stage {
-                weights: packed3d(&weights, c, o)?,
+                weights,
                 bias,
                 relu: relu.is_some(),
             });
@@ -333,9 +343,9 @@ impl PeeledInput {
             };
             peeled_nodes.push(first);
             if peeled.layer == FirstLayer::Down {
-                let mut longer = peeled.clone();
-                if let Some(end) = longer.extend(model, out) {
-                    (peeled, out) = (longer, end);
+                // `extend` changes nothing unless the ReLU follows, and stops at a computed value.
+                if let Some(end) = peeled.extend(model, out) {
+                    out = end;
                 }
             }
             let fact = model.outlet_fact(out)?.clone();
