@@ -100,7 +100,7 @@ struct Job<'a> {
     out: &'a mut [f32],
 }
 
-crate::simd::avx2_dispatch!(
+crate::simd::simd_dispatch!(
     /// [`planes_loop`] for the best instruction set the CPU has.
     fn planes_any(job: Job<'_>) => planes_loop
 );

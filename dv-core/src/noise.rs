@@ -159,7 +159,7 @@ struct Pairs<'a> {
     out: &'a mut [f32],
 }
 
-crate::simd::avx2_dispatch!(
+crate::simd::simd_dispatch!(
     /// [`transform`] for the best instruction set the CPU has (bit-identical either way).
     fn transform_any(pairs: Pairs<'_>) => transform
 );

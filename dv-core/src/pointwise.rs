@@ -111,7 +111,7 @@ struct Job<'a, 'v> {
     scratch: &'a mut [f32],
 }
 
-crate::simd::avx2_dispatch!(
+crate::simd::simd_dispatch!(
     /// [`mix`] for the best instruction set the CPU has.
     fn mix_any(job: Job<'_, '_>) => mix
 );

@@ -14,8 +14,8 @@
 //! Speed: every weight is a product of eighth powers of one `exp` per level (see `pixel`), so
 //! a pixel costs `L` `exp`s, not `4L`; every per-pixel loop runs over contiguous arrays with
 //! four-lane partial sums and maxima, so it vectorises with whatever SIMD the target has (SSE2
-//! on any x86-64, NEON on aarch64; with `std` on x86-64 an AVX2 copy is chosen at run time,
-//! bit-identical). criterion `regress` at 640×480 (`cargo bench -p dv-core --features std
+//! on any x86-64, NEON on aarch64; with `std` on x86-64 an AVX-512F or AVX2 copy is chosen at
+//! run time, bit-identical). criterion `regress` at 640×480 (`cargo bench -p dv-core --features std
 //! --bench kernels -- regress`): 228 ms for one `exp` per term, 99 ms for a geometric run of
 //! two `exp`s per segment, 86 ms with AVX2, 61 ms with the segment peaks in one loop and every
 //! loop over whole vectors, 51 ms with one `exp` per level and the uncertainty's whole
@@ -358,9 +358,9 @@ struct Job<'a> {
     uncertainty: Option<&'a mut [f32]>,
 }
 
-crate::simd::avx2_dispatch!(
+crate::simd::simd_dispatch!(
     /// [`rows`] for the best instruction set the CPU has (AVX2 has twice the lanes of the
-    /// SSE2 baseline; every value is bit-identical either way).
+    /// SSE2 baseline, AVX-512F four times; every value is bit-identical whichever runs).
     fn rows_any<const L: usize>(job: Job<'_>) => rows
 );
 

@@ -5,7 +5,7 @@
 /// run-time detection needs), and for the baseline the crate is built for otherwise. No FMA
 /// is enabled and the kernels do not reassociate, so every copy gives the same bits; the
 /// wider instruction sets only widen the vectors.
-macro_rules! avx2_dispatch {
+macro_rules! simd_dispatch {
     ($(#[$m:meta])* fn $name:ident $(<const $g:ident: usize>)? ($arg:ident: $ty:ty) => $kernel:ident) => {
         $(#[$m])*
         fn $name $(<const $g: usize>)? ($arg: $ty) {
@@ -41,4 +41,4 @@ macro_rules! avx2_dispatch {
     };
 }
 
-pub(crate) use avx2_dispatch;
+pub(crate) use simd_dispatch;

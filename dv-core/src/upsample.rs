@@ -149,7 +149,7 @@ struct Level<'a, 'v> {
     volume_rows: &'a mut [f32],
 }
 
-crate::simd::avx2_dispatch!(
+crate::simd::simd_dispatch!(
     /// [`level_rows`] for the best instruction set the CPU has.
     fn level_any(job: Level<'_, '_>) => level_rows
 );
