@@ -148,7 +148,7 @@ fn planes_loop(job: Job<'_>) {
             for (y, out_row) in out_plane[y0 * cols..(y0 + n) * cols].chunks_exact_mut(cols).enumerate() {
                 if cols >= CHUNK + 2 {
                     // Both edge columns in one pass over the taps, each tap's two columns
-                    // inside the row in order (`point`'s sums, without its per-tap tests).
+                    // inside the row in order ([`value`]'s sums, without its per-tap tests).
                     let (mut first, mut last) = (head.bias, head.bias);
                     for (c, kernel) in head.weights.chunks_exact(TAPS).enumerate() {
                         for (t, k) in kernel.chunks_exact(3).enumerate() {
