@@ -168,6 +168,9 @@ pub(crate) struct PeeledInput {
     pub(crate) bias: Vec<f32>,
     /// Whether it takes `V ⊙ W` (the graph's product of its two inputs) rather than `V`.
     pub(crate) filtered: bool,
+    /// Its data when not the volume: the plan input of this index (another peeled layer's
+    /// output, which the plan reads too), an f32 `[1, C, L', h', w']`.
+    pub(crate) source: Option<usize>,
     /// The new input's shape (`[1, O, L', h', w']`, or `[1, O, L·h·w]` for a matrix-product
     /// pointwise layer of a decluttered NNEF graph): the last stage's output.
     pub(crate) shape: Vec<usize>,
@@ -324,18 +327,34 @@ impl PeeledInput {
         // Peeled layers stay in the model, unused, until tract prunes them: skip them here.
         let mut peeled_nodes = vec![];
         loop {
-            let mut sources: Vec<(OutletId, bool)> =
-                same_values(model, volume).into_iter().map(|o| (o, false)).collect();
+            // (data, filtered, the plan input it is when not the volume)
+            let mut sources: Vec<(OutletId, bool, Option<usize>)> = same_values(model, volume)
+                .into_iter()
+                .map(|o| (o, false, None))
+                .collect();
             if let Some(filter) = filter {
-                sources.extend(filtered(model, volume, filter).into_iter().map(|o| (o, true)));
+                sources.extend(filtered(model, volume, filter).into_iter().map(|o| (o, true, None)));
             }
-            let found = sources.iter().find_map(|&(src, filtered)| {
+            // A strided layer's output that the plan reads elsewhere too (the aggregators'
+            // `mid1`, which `up2`'s residual add reads) may feed a strided layer of its own.
+            for (i, feed) in feeds.iter().enumerate() {
+                if let Feed::Layer(p) = feed {
+                    if p.layer == FirstLayer::Down && model.outlet_successors(model.inputs[i]).len() > 1 {
+                        sources.push((model.inputs[i], false, Some(i)));
+                    }
+                }
+            }
+            let found = sources.iter().find_map(|&(src, filtered, source)| {
                 model.outlet_successors(src).iter().find_map(|inlet| {
                     let node = model.node(inlet.node);
+                    let peel = |(mut p, out): (PeeledInput, OutletId)| {
+                        p.source = source;
+                        (source.is_none() || p.layer == FirstLayer::Down).then_some((p, node.id, out))
+                    };
                     (node.inputs[0] == src && !peeled_nodes.contains(&node.id))
                         .then(|| Self::conv(model, node, filtered).or_else(|| Self::einsum(model, node, filtered)))
                         .flatten()
-                        .map(|(p, out)| (p, node.id, out))
+                        .and_then(peel)
                 })
             });
             let Some((mut peeled, first, mut out)) = found else {
@@ -386,6 +405,7 @@ impl PeeledInput {
                 weights,
                 bias,
                 filtered,
+                source: None,
                 shape,
                 relu: false,
                 then: vec![],
@@ -444,6 +464,7 @@ impl PeeledInput {
                 weights,
                 bias,
                 filtered,
+                source: None,
                 shape,
                 relu: false,
                 then: vec![],
@@ -460,6 +481,22 @@ fn drop_unused_inputs(model: &mut TypedModel, feeds: &mut Vec<Feed>) -> TractRes
     let keep: Vec<bool> = model.inputs.iter().map(|i| order.contains(&i.node)).collect();
     let mut keep_it = keep.iter();
     model.inputs.retain(|_| *keep_it.next().unwrap_or(&true));
+    // Plan input `i` becomes `new[i]`: a layer computed from another keeps pointing at it.
+    let new: Vec<Option<usize>> = keep
+        .iter()
+        .scan(0, |n, &k| {
+            *n += usize::from(k);
+            Some(k.then(|| *n - 1))
+        })
+        .collect();
+    for (feed, _) in feeds.iter_mut().zip(&keep).filter(|(_, &k)| k) {
+        if let Feed::Layer(PeeledInput { source: Some(i), .. }) = feed {
+            *i =
+                new.get(*i).copied().flatten().ok_or_else(|| {
+                    tract_nnef::tract_core::internal::format_err!("a peeled layer reads a dropped input")
+                })?;
+        }
+    }
     let mut keep_it = keep.iter();
     feeds.retain(|_| *keep_it.next().unwrap_or(&true));
     Ok(())
@@ -1458,10 +1495,23 @@ mod tests {
     fn peeled_plans_take_no_volume_and_end_at_the_phases_onnx_and_nnef() {
         for dir in ["bundle", "bundle-nnef"] {
             for (p, filtered) in planned(dir, true).into_iter().zip([false, true]) {
-                // Only the strided convs' output feeds the plan; the skip conv runs in the top.
-                let [Feed::Layer(down)] = &p.feeds[..] else {
+                // Only the strided convs' outputs feed the plan; the skip conv runs in the top.
+                let [Feed::Layer(down), Feed::Layer(down2)] = &p.feeds[..] else {
                     panic!("{dir}: {} feeds", p.feeds.len())
                 };
+                // `down2` and `mid2` come from the first chain's output, which the plan
+                // still reads (`up2`'s residual add), so it stays plan input 0.
+                assert_eq!(
+                    (down.source, down2.source, down2.layer, down2.filtered),
+                    (None, Some(0), FirstLayer::Down, false),
+                    "{dir}"
+                );
+                assert_eq!(down2.shape, [1, 32, 12, 8, 20], "{dir}");
+                let relus: Vec<bool> = down2.then.iter().map(|s| s.relu).collect();
+                assert_eq!(
+                    (down2.relu, &relus[..], down2.then[0].bias.len()),
+                    (true, &[true][..], 32)
+                );
                 assert_eq!(
                     (down.layer, down.filtered, down.bias.len()),
                     (FirstLayer::Down, filtered, 16)
@@ -1547,6 +1597,7 @@ mod tests {
             weights: vec![1.0],
             bias: vec![0.0],
             filtered: false,
+            source: None,
             shape: vec![1, 1, 4, 4, 4],
             relu: false,
             then: vec![],

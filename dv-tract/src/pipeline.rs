@@ -216,22 +216,34 @@ impl Graphs<'_> {
     /// computes for it, in the order of `feeds`.
     fn inputs(&mut self, plan: &Plan, feeds: &[Feed], v: &VolumeView<'_>, w: Option<&[f32]>) -> Result<TVec<TValue>> {
         let [_, _, levels, rows, cols] = self.shape;
-        feeds
-            .iter()
-            .enumerate()
-            .map(|(i, feed)| {
-                Ok(match (feed, w) {
-                    (Feed::Input(0), _) => match v.data() {
-                        VolumeData::F16(d) => graph::input(plan, i, &self.shape, d)?,
-                        VolumeData::F32(d) => graph::input(plan, i, &self.shape, d)?,
-                    },
-                    (Feed::Input(1), Some(w)) => graph::input(plan, i, &[1, 1, levels, rows, cols], w)?,
-                    (Feed::Input(n), _) => return Err(Error::Input(format!("aggregator graph input {n} unknown"))),
-                    (Feed::Layer(p), _) => self.layer(p, v, w)?,
-                }
-                .into())
-            })
-            .collect()
+        let mut values: TVec<TValue> = TVec::new();
+        for (i, feed) in feeds.iter().enumerate() {
+            let value = match (feed, w) {
+                (Feed::Input(0), _) => match v.data() {
+                    VolumeData::F16(d) => graph::input(plan, i, &self.shape, d)?,
+                    VolumeData::F32(d) => graph::input(plan, i, &self.shape, d)?,
+                },
+                (Feed::Input(1), Some(w)) => graph::input(plan, i, &[1, 1, levels, rows, cols], w)?,
+                (Feed::Input(n), _) => return Err(Error::Input(format!("aggregator graph input {n} unknown"))),
+                (Feed::Layer(p), _) => match p.source {
+                    None => self.layer(p, v, w)?,
+                    // Another peeled layer's output, computed before it (a lower index).
+                    Some(j) => {
+                        let bad = |e: String| Error::Input(format!("peeled layer {i}'s input {j}: {e}"));
+                        let t = values.get(j).ok_or_else(|| bad("not computed yet".into()))?;
+                        let [_, c, l, h, w] = t.shape()[..] else {
+                            return Err(bad("not 5-D".into()));
+                        };
+                        let view = t.try_as_plain_ram().map_err(|e| bad(e.to_string()))?;
+                        let data = view.as_slice::<f32>().map_err(|e| bad(e.to_string()))?;
+                        let x = VolumeView::new(VolumeData::F32(data), c, l, h, w)?;
+                        self.layer(p, &x, None)?
+                    }
+                },
+            };
+            values.push(value.into());
+        }
+        Ok(values)
     }
 
     /// A peeled layer's output (through the stride-1 convolutions peeled with it), in bands
