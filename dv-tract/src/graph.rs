@@ -317,8 +317,9 @@ impl PeeledInput {
     /// the volume (input 0) or its product with the filter (input 1) by a new last model input
     /// (a 1×1×1 one, stride 1, or a 3×3×3 one, stride 2, zero padding 1; dilation and groups
     /// 1, constant weights and bias, batch 1; in decluttered NNEF graphs a 1×1×1 one is a
-    /// reshape, matrix product and bias add). Returns what feeds each input of the model, in
-    /// order.
+    /// reshape, matrix product and bias add), and a strided one whose data is a strided
+    /// layer's new input that the model reads elsewhere too (its [`PeeledInput::source`]).
+    /// Returns what feeds each input of the model, in order.
     fn peel(model: &mut TypedModel) -> TractResult<Vec<Feed>> {
         let mut feeds = Feed::inputs(model);
         let (Some(&volume), filter) = (model.inputs.first(), model.inputs.get(1).copied()) else {
