@@ -127,12 +127,7 @@ fn planes_loop(job: Job<'_>) {
         out,
     } = job;
     let plane = rows * cols;
-    // Start of input row (c, z, r) for the taps of output row (l, y), or None off the volume.
-    let row_start = |c: usize, l: usize, y: usize, dz: usize, dy: usize| {
-        let z = (l + dz).checked_sub(1).filter(|&z| z < levels)?;
-        let r = (y + dy).checked_sub(1).filter(|&r| r < rows)?;
-        Some((c * levels + z) * plane + r * cols)
-    };
+    let row_start = |c, l, y, dz, dy| row_start((levels, rows, cols), c, (l, y), (dz, dy));
     for (l, out_plane) in planes.zip(out.chunks_exact_mut(plane)) {
         let mut y0 = 0;
         while y0 < rows {
@@ -172,6 +167,20 @@ fn planes_loop(job: Job<'_>) {
     }
 }
 
+/// Where input row `(c, l + dz − 1, y + dy − 1)` of a `[C][levels][rows][cols]` volume starts:
+/// the row that output row `(l, y)`'s taps `dz, dy` read, or `None` off the volume.
+#[inline(always)]
+fn row_start(
+    (levels, rows, cols): (usize, usize, usize),
+    c: usize,
+    (l, y): (usize, usize),
+    (dz, dy): (usize, usize),
+) -> Option<usize> {
+    let z = (l + dz).checked_sub(1).filter(|&z| z < levels)?;
+    let r = (y + dy).checked_sub(1).filter(|&r| r < rows)?;
+    Some(((c * levels + z) * rows + r) * cols)
+}
+
 /// Output value `(l, y, i)` on its own, each tap's products added one at a time in the
 /// order every other path keeps (the reference for narrow rows and for the tests).
 #[inline(always)]
@@ -184,12 +193,9 @@ fn value(
     let mut a = head.bias;
     for (c, kernel) in head.weights.chunks_exact(TAPS).enumerate() {
         for (t, k) in kernel.chunks_exact(3).enumerate() {
-            let z = (l + t / 3).checked_sub(1).filter(|&z| z < levels);
-            let r = (y + t % 3).checked_sub(1).filter(|&r| r < rows);
-            let (Some(z), Some(r)) = (z, r) else {
+            let Some(start) = row_start((levels, rows, cols), c, (l, y), (t / 3, t % 3)) else {
                 continue;
             };
-            let start = ((c * levels + z) * rows + r) * cols;
             for (dx, k) in k.iter().enumerate() {
                 if let Some(q) = (i + dx).checked_sub(1).filter(|&q| q < cols) {
                     a += k * x[start + q];
@@ -315,12 +321,7 @@ mod tests {
         let x = lcg(5, c * levels * rows * cols);
         let w = lcg(6, c * 27);
         let head = Head::new(&w, 0.3).unwrap();
-        let plane = rows * cols;
-        let start = |l: usize, y: usize, c: usize, dz: usize, dy: usize| {
-            let z = (l + dz).checked_sub(1).filter(|&z| z < levels)?;
-            let r = (y + dy).checked_sub(1).filter(|&r| r < rows)?;
-            Some((c * levels + z) * plane + r * cols)
-        };
+        let start = |l, y, c, dz, dy| row_start((levels, rows, cols), c, (l, y), (dz, dy));
         for (l, y0) in [(0, 0), (1, 1), (3, 2)] {
             let mut grouped = vec![0.0f32; ROWS * cols];
             row_chunks::<ROWS>(head, &x, cols, &mut grouped, |c, y, dz, dy| start(l, y0 + y, c, dz, dy));
