@@ -248,14 +248,14 @@ pub(crate) fn rows_any(job: impl Rows) {
 /// dispatched copy's instruction set.
 pub(crate) trait Rows {
     /// Every output row, each of its tiles computed by `tile`.
-    fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>) -> [[f32; XT]; CO]);
+    fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>, &mut [[f32; XT]; CO]));
 }
 
 impl Rows for Job<'_, '_> {
     /// Fills the scratch with each row's `k` padded input rows, then runs the tiles of every
     /// block of output channels that meets `outputs`.
     #[inline(always)]
-    fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>) -> [[f32; XT]; CO]) {
+    fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>, &mut [[f32; XT]; CO])) {
         let Job {
             conv,
             x,
@@ -273,31 +273,44 @@ impl Rows for Job<'_, '_> {
             1 => padded(w, k - 1),
             _ => padded(wo, 1),
         };
+        // A ring of `k` rows per channel: padded row `p` (input row `p − k/2`) lives in slot
+        // `p % k`, so output row `y` reads slots of `s·y ..= s·y + k − 1` and gathers only the
+        // rows the row before did not (at 3×3: one at stride 1, two at stride 2).
         for y in 0..ho {
-            if conv.stride == 1 {
-                for (r, row) in scratch.chunks_exact_mut(wp).enumerate() {
-                    row.fill(0.0);
-                    let (c, i) = (r / k, r % k);
-                    // Input row y + i − k/2, zero outside the image (the padding).
-                    if let Some(src) = (y + i).checked_sub(half).filter(|&yy| yy < h) {
-                        let start = c * plane + src * w;
-                        row[half..half + w].copy_from_slice(&x[start..start + w]);
-                    }
-                }
-            } else {
-                // Stride 2: input row 2y + i − k/2 split into its odd and even columns, so every
-                // tap reads whole vectors ([`tap`]).
-                for (r, halves) in scratch.chunks_exact_mut(2 * wp).enumerate() {
-                    let (c, i) = (r / k, r % k);
-                    let (odd, even) = halves.split_at_mut(wp);
-                    match (2 * y + i).checked_sub(half).filter(|&yy| yy < h) {
-                        Some(src) => split_columns(&x[c * plane + src * w..][..w], odd, even),
-                        None => halves.fill(0.0),
+            let first = if y == 0 || k == 1 { 0 } else { k - conv.stride };
+            for c in 0..conv.inputs {
+                for i in first..k {
+                    let p = conv.stride * y + i;
+                    let r = c * k + p % k;
+                    let src = p
+                        .checked_sub(half)
+                        .filter(|&yy| yy < h)
+                        .map(|yy| &x[c * plane + yy * w..][..w]);
+                    if conv.stride == 1 {
+                        let row = &mut scratch[r * wp..][..wp];
+                        match src {
+                            Some(src) => {
+                                row[..half].fill(0.0);
+                                row[half..half + w].copy_from_slice(src);
+                                row[half + w..].fill(0.0);
+                            }
+                            None => row.fill(0.0),
+                        }
+                    } else {
+                        // Stride 2: split into its odd and even columns, so every tap reads
+                        // whole vectors ([`tap`]).
+                        let halves = &mut scratch[2 * r * wp..][..2 * wp];
+                        let (odd, even) = halves.split_at_mut(wp);
+                        match src {
+                            Some(src) => split_columns(src, odd, even),
+                            None => halves.fill(0.0),
+                        }
                     }
                 }
             }
+            let slots = core::array::from_fn(|i| (conv.stride * y + i) % k);
             let at = y * wo;
-            sweep(conv, (scratch, wp, [0, 1, 2]), &outputs, wo, &tile, |oc, x0, acc| {
+            sweep(conv, (scratch, wp, slots), &outputs, wo, &tile, |oc, x0, acc| {
                 let dst = &mut out[(oc - outputs.start) * ho * wo + at + x0..][..acc.len()];
                 let res = residual.map(|r| &r[oc * ho * wo + at + x0..][..acc.len()]);
                 for (i, (d, &a)) in dst.iter_mut().zip(acc).enumerate() {
@@ -322,28 +335,34 @@ pub(crate) fn sweep<const CO: usize, const XT: usize>(
     (rows, wp, slots): (&[f32], usize, [usize; 3]),
     outputs: &Range<usize>,
     wo: usize,
-    tile: &impl Fn(Tile<'_>) -> [[f32; XT]; CO],
+    tile: &impl Fn(Tile<'_>, &mut [[f32; XT]; CO]),
     mut store: impl FnMut(usize, usize, &[f32]),
 ) {
     let taps = conv.inputs * conv.k * conv.k;
+    // The tile writes its sums here: returned by value they went through `memcpy` (7 % of a
+    // 3×3 convolution's `perf` samples on Zen 3).
+    let mut acc = [[0.0f32; XT]; CO];
     let mut o = outputs.start - outputs.start % CO;
     while o < outputs.end {
         let block = &conv.packed[(o / BLOCK) * BLOCK * taps..][..BLOCK * taps];
         let lane = o % BLOCK;
         let mut x0 = 0;
         while x0 < wo {
-            let acc = tile(Tile {
-                rows,
-                wp,
-                slots,
-                x0,
-                weights: &block[lane..],
-                inputs: conv.inputs,
-                k: conv.k,
-                stride: conv.stride,
-            });
+            tile(
+                Tile {
+                    rows,
+                    wp,
+                    slots,
+                    x0,
+                    weights: &block[lane..],
+                    inputs: conv.inputs,
+                    k: conv.k,
+                    stride: conv.stride,
+                },
+                &mut acc,
+            );
             let cols = XT.min(wo - x0);
-            for (j, mut a) in acc.into_iter().enumerate() {
+            for (j, a) in acc.iter_mut().enumerate() {
                 if let Some(&b) = conv.bias.get(o + j).filter(|_| outputs.contains(&(o + j))) {
                     a.iter_mut().for_each(|v| *v += b);
                     store(o + j, x0, &a[..cols]);
@@ -404,8 +423,8 @@ fn tap<const K: usize, const S: usize>(c: usize, i: usize, j: usize) -> (usize, 
 /// multiply-add each (portable; the intrinsic copies below do the same in registers).
 #[cfg_attr(target_arch = "aarch64", allow(dead_code))] // the tests' reference there
 #[inline(always)]
-fn tile<const CO: usize, const XT: usize, const K: usize, const S: usize>(t: Tile<'_>) -> [[f32; XT]; CO] {
-    let mut acc = [[0.0f32; XT]; CO];
+fn tile<const CO: usize, const XT: usize, const K: usize, const S: usize>(t: Tile<'_>, acc: &mut [[f32; XT]; CO]) {
+    *acc = [[0.0f32; XT]; CO];
     for c in 0..t.inputs {
         for i in 0..K {
             for j in 0..K {
@@ -420,18 +439,17 @@ fn tile<const CO: usize, const XT: usize, const K: usize, const S: usize>(t: Til
             }
         }
     }
-    acc
 }
 
 /// The portable tile (4 × 16) for `t`'s kernel side and stride.
 #[cfg_attr(target_arch = "aarch64", allow(dead_code))]
 #[inline(always)]
-pub(crate) fn portable(t: Tile<'_>) -> [[f32; 16]; 4] {
+pub(crate) fn portable(t: Tile<'_>, acc: &mut [[f32; 16]; 4]) {
     match (t.k, t.stride) {
-        (1, 1) => tile::<4, 16, 1, 1>(t),
-        (1, _) => tile::<4, 16, 1, 2>(t),
-        (_, 1) => tile::<4, 16, 3, 1>(t),
-        _ => tile::<4, 16, 3, 2>(t),
+        (1, 1) => tile::<4, 16, 1, 1>(t, acc),
+        (1, _) => tile::<4, 16, 1, 2>(t, acc),
+        (_, 1) => tile::<4, 16, 3, 1>(t, acc),
+        _ => tile::<4, 16, 3, 2>(t, acc),
     }
 }
 
@@ -443,18 +461,29 @@ macro_rules! simd_tile {
     ($tile:ident, $rows:ident, $feat:literal, $v:ty, $lanes:literal, $co:literal, $vecs:literal,
      $zero:expr, $load:ident, $set1:ident, $fma:ident, $store:ident) => {
         #[target_feature(enable = $feat)]
-        fn $tile<const K: usize, const S: usize>(t: Tile<'_>) -> [[f32; $lanes * $vecs]; $co] {
+        fn $tile<const K: usize, const S: usize>(t: Tile<'_>, out: &mut [[f32; $lanes * $vecs]; $co]) {
+            // Every tap reads `rows[r·wp + x0 + off..][..$lanes·$vecs]` with `r < C·K·S` (its
+            // slot `< K`) and `off ≤ (K − 1) / S`: one check here instead of two per tap (their
+            // compares and branches left the FMA pipes short of issue slots on Zen 3).
+            let span = $lanes * $vecs;
+            assert!(
+                t.slots[..K].iter().all(|&s| s < K)
+                    && t.x0 + (K - 1) / S + span <= t.wp
+                    && t.inputs * K * S * t.wp <= t.rows.len(),
+                "conv2d tile outside its scratch rows"
+            );
             let mut acc: [[$v; $vecs]; $co] = [[$zero; $vecs]; $co];
             for c in 0..t.inputs {
                 let wc = &t.weights[c * K * K * BLOCK..][..(K * K - 1) * BLOCK + $co];
                 for i in 0..K {
                     for j in 0..K {
                         let (r, off) = tap::<K, S>(c, t.slots[i], j);
-                        let xs = &t.rows[r * t.wp + t.x0 + off..][..$lanes * $vecs];
+                        // SAFETY: in bounds by the check above.
+                        let xs = unsafe { t.rows.as_ptr().add(r * t.wp + t.x0 + off) };
                         let mut x: [$v; $vecs] = [$zero; $vecs];
                         for (v, xv) in x.iter_mut().enumerate() {
-                            // SAFETY: `xs` holds `$vecs` vectors of `$lanes` f32s.
-                            *xv = unsafe { $load(xs.as_ptr().add(v * $lanes)) };
+                            // SAFETY: `xs` starts `span` readable f32s (the check above).
+                            *xv = unsafe { $load(xs.add(v * $lanes)) };
                         }
                         let wt = &wc[(i * K + j) * BLOCK..][..$co];
                         for (a, &w) in acc.iter_mut().zip(wt) {
@@ -466,23 +495,21 @@ macro_rules! simd_tile {
                     }
                 }
             }
-            let mut out = [[0.0f32; $lanes * $vecs]; $co];
             for (o, a) in out.iter_mut().zip(&acc) {
                 for (v, &s) in a.iter().enumerate() {
                     // SAFETY: `o` holds `$vecs` vectors of `$lanes` f32s.
                     unsafe { $store(o.as_mut_ptr().add(v * $lanes), s) };
                 }
             }
-            out
         }
 
         #[target_feature(enable = $feat)]
         pub(super) fn $rows(job: impl Rows) {
-            job.rows::<$co, { $lanes * $vecs }>(|t| match (t.k, t.stride) {
-                (1, 1) => $tile::<1, 1>(t),
-                (1, _) => $tile::<1, 2>(t),
-                (_, 1) => $tile::<3, 1>(t),
-                _ => $tile::<3, 2>(t),
+            job.rows::<$co, { $lanes * $vecs }>(|t, out| match (t.k, t.stride) {
+                (1, 1) => $tile::<1, 1>(t, out),
+                (1, _) => $tile::<1, 2>(t, out),
+                (_, 1) => $tile::<3, 1>(t, out),
+                _ => $tile::<3, 2>(t, out),
             })
         }
     };

@@ -169,7 +169,7 @@ impl Rows for Job<'_, '_> {
     /// One output row at a time: gather the input rows it does not share with the row
     /// before into the scratch, then run the tiles.
     #[inline(always)]
-    fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>) -> [[f32; XT]; CO]) {
+    fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>, &mut [[f32; XT]; CO])) {
         let Job {
             conv,
             v,
