@@ -169,6 +169,49 @@ fn kernels(c: &mut Criterion) {
         })
     });
 
+    // The reference encoder's first stem conv: 3 → 16, 3×3, stride 2, ReLU, full → 1/2 res.
+    let (rgb_w, rgb_b) = (rand(16 * 3 * 9), rand(16));
+    let mut rgb_packed = vec![0.0; Conv2d::packed_len(3, 16, 3)];
+    Conv2d::pack(&rgb_w, 3, 16, 3, &mut rgb_packed).unwrap();
+    let rgb = Conv2d::new(&rgb_packed, &rgb_b, 3, 3).unwrap().with_stride(2).unwrap();
+    let image = rand(3 * pixels);
+    let (mut rgb_out, mut rgb_scratch) = (vec![0.0; 16 * 4 * cells], vec![0.0; rgb.scratch_len(4 * grid.w())]);
+    g.bench_function("conv2d_c3_o16_k3_stride2", |b| {
+        b.iter(|| {
+            rgb.run(
+                black_box(&image),
+                (4 * grid.h(), 4 * grid.w()),
+                None,
+                true,
+                0..16,
+                &mut rgb_out,
+                &mut rgb_scratch,
+            )
+            .unwrap()
+        })
+    });
+
+    // The reference encoder's group-correlation head: 32 → 32, 1×1, 1/4 res.
+    let (head_w, head_b) = (rand(32 * 32), rand(32));
+    let mut head_packed = vec![0.0; Conv2d::packed_len(32, 32, 1)];
+    Conv2d::pack(&head_w, 32, 32, 1, &mut head_packed).unwrap();
+    let gwc = Conv2d::new(&head_packed, &head_b, 32, 1).unwrap();
+    let mut head_scratch = vec![0.0; gwc.scratch_len(grid.w())];
+    g.bench_function("conv2d_c32_o32_k1", |b| {
+        b.iter(|| {
+            gwc.run(
+                black_box(&feat),
+                (grid.h(), grid.w()),
+                None,
+                false,
+                0..32,
+                &mut conv_out,
+                &mut head_scratch,
+            )
+            .unwrap()
+        })
+    });
+
     let x = rand(L * cells);
     let bias = [0.1f32; L];
     let mut w = vec![0.0; L * cells];

@@ -50,7 +50,7 @@ pub struct Options {
     /// `dv_core::pointwise` and a stride-2 3×3×3 one (with the stride-1 ones behind it) by
     /// `dv_core::conv3d` (same result within f32 rounding; for comparisons).
     pub layers_in_graph: bool,
-    /// Keep peak RSS near the live heap: [`Pipeline::new`] has the C heap map blocks of 32 MB
+    /// Keep peak RSS near the live heap: [`Pipeline::new`] has the C heap map blocks of 4 MB
     /// and more straight from the OS ([`crate::alloc::map_large_blocks`], process-wide) and
     /// each graph run starts by handing free heap pages back ([`crate::alloc::trim_heap`]).
     /// glibc otherwise keeps earlier runs' freed tensors resident and the next run's peak
@@ -60,11 +60,13 @@ pub struct Options {
     pub lean_heap: bool,
 }
 
-/// The C heap's mmap threshold under [`Options::lean_heap`]: what matters is that it is
-/// fixed (glibc stops raising it, and its trim threshold with it, after large frees). 8, 16
-/// and 32 MB gave 127–142 MB at 640×480, the lower ones with more page faults; 32 MB is the
-/// most 64-bit glibc accepts.
-const LEAN_HEAP_MMAP_BYTES: usize = 32 << 20;
+/// The C heap's mmap threshold under [`Options::lean_heap`]: fixed, so glibc stops raising
+/// it (and its trim threshold with it) after large frees, and low, so tract's per-run tensors
+/// of a few MB (at 640×480 its 8.4 MB `Pad` outputs) are mapped and unmapped whole instead
+/// of fragmenting the heap. Session 13 (Zen 3, 640×480, peak RSS on one / two threads): 32
+/// MB 147–167 / 161–166 MB, 10–16 MB 148–167 / 162–163 MB, 8 and 4 MB 122 / 123 MB with
+/// frames within the run-to-run noise (`dv-tract/README.md`).
+const LEAN_HEAP_MMAP_BYTES: usize = 4 << 20;
 
 /// Most threads accepted by [`Options::threads`].
 pub const MAX_THREADS: usize = 256;
