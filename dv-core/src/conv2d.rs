@@ -252,8 +252,9 @@ pub(crate) trait Rows {
 }
 
 impl Rows for Job<'_, '_> {
-    /// Fills the scratch with each row's `k` padded input rows, then runs the tiles of every
-    /// block of output channels that meets `outputs`.
+    /// Keeps each channel's last `k` padded input rows in the scratch (a ring: each output row
+    /// gathers only the rows it does not share with the one before), then runs the tiles of
+    /// every block of output channels that meets `outputs`.
     #[inline(always)]
     fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>, &mut [[f32; XT]; CO])) {
         let Job {
