@@ -122,95 +122,42 @@ fn kernels(c: &mut Criterion) {
         })
     });
 
-    // The reference encoder's residual-block conv: 32 → 32, 3×3, residual + ReLU, 1/4 res.
-    let (conv_w, conv_b) = (rand(32 * 32 * 9), rand(32));
-    let mut conv_packed = vec![0.0; Conv2d::packed_len(32, 32, 3)];
-    Conv2d::pack(&conv_w, 32, 32, 3, &mut conv_packed).unwrap();
-    let conv = Conv2d::new(&conv_packed, &conv_b, 32, 3).unwrap();
+    // The reference encoder's convs: (name, C, O, k, stride, input side in 1/4-res cells,
+    // residual, ReLU).
     let (feat, res) = (rand(32 * cells), rand(32 * cells));
-    let (mut conv_out, mut conv_scratch) = (vec![0.0; 32 * cells], vec![0.0; conv.scratch_len(grid.w())]);
-    g.bench_function("conv2d_c32_o32_k3_residual", |b| {
-        b.iter(|| {
-            conv.run(
-                black_box(&feat),
-                (grid.h(), grid.w()),
-                Some(&res),
-                true,
-                0..32,
-                &mut conv_out,
-                &mut conv_scratch,
-            )
-            .unwrap()
-        })
-    });
-
-    // The reference encoder's second stem conv: 16 → 32, 3×3, stride 2, ReLU, 1/2 → 1/4 res.
-    let (stem_w, stem_b) = (rand(32 * 16 * 9), rand(32));
-    let mut stem_packed = vec![0.0; Conv2d::packed_len(16, 32, 3)];
-    Conv2d::pack(&stem_w, 16, 32, 3, &mut stem_packed).unwrap();
-    let stem = Conv2d::new(&stem_packed, &stem_b, 16, 3)
-        .unwrap()
-        .with_stride(2)
-        .unwrap();
-    let half = rand(16 * 4 * cells);
-    let mut stem_scratch = vec![0.0; stem.scratch_len(2 * grid.w())];
-    g.bench_function("conv2d_c16_o32_k3_stride2", |b| {
-        b.iter(|| {
-            stem.run(
-                black_box(&half),
-                (2 * grid.h(), 2 * grid.w()),
-                None,
-                true,
-                0..32,
-                &mut conv_out,
-                &mut stem_scratch,
-            )
-            .unwrap()
-        })
-    });
-
-    // The reference encoder's first stem conv: 3 → 16, 3×3, stride 2, ReLU, full → 1/2 res.
-    let (rgb_w, rgb_b) = (rand(16 * 3 * 9), rand(16));
-    let mut rgb_packed = vec![0.0; Conv2d::packed_len(3, 16, 3)];
-    Conv2d::pack(&rgb_w, 3, 16, 3, &mut rgb_packed).unwrap();
-    let rgb = Conv2d::new(&rgb_packed, &rgb_b, 3, 3).unwrap().with_stride(2).unwrap();
     let image = rand(3 * pixels);
-    let (mut rgb_out, mut rgb_scratch) = (vec![0.0; 16 * 4 * cells], vec![0.0; rgb.scratch_len(4 * grid.w())]);
-    g.bench_function("conv2d_c3_o16_k3_stride2", |b| {
-        b.iter(|| {
-            rgb.run(
-                black_box(&image),
-                (4 * grid.h(), 4 * grid.w()),
-                None,
-                true,
-                0..16,
-                &mut rgb_out,
-                &mut rgb_scratch,
-            )
-            .unwrap()
-        })
-    });
-
-    // The reference encoder's group-correlation head: 32 → 32, 1×1, 1/4 res.
-    let (head_w, head_b) = (rand(32 * 32), rand(32));
-    let mut head_packed = vec![0.0; Conv2d::packed_len(32, 32, 1)];
-    Conv2d::pack(&head_w, 32, 32, 1, &mut head_packed).unwrap();
-    let gwc = Conv2d::new(&head_packed, &head_b, 32, 1).unwrap();
-    let mut head_scratch = vec![0.0; gwc.scratch_len(grid.w())];
-    g.bench_function("conv2d_c32_o32_k1", |b| {
-        b.iter(|| {
-            gwc.run(
-                black_box(&feat),
-                (grid.h(), grid.w()),
-                None,
-                false,
-                0..32,
-                &mut conv_out,
-                &mut head_scratch,
-            )
-            .unwrap()
-        })
-    });
+    let half = rand(16 * 4 * cells);
+    let encoder = [
+        // a residual block's second conv, at 1/4 resolution
+        ("conv2d_c32_o32_k3_residual", 32, 32, 3, 1, 1, true, true),
+        // the second stem conv, 1/2 → 1/4 resolution
+        ("conv2d_c16_o32_k3_stride2", 16, 32, 3, 2, 2, false, true),
+        // the first stem conv, full → 1/2 resolution
+        ("conv2d_c3_o16_k3_stride2", 3, 16, 3, 2, 4, false, true),
+        // the group-correlation head, at 1/4 resolution
+        ("conv2d_c32_o32_k1", 32, 32, 1, 1, 1, false, false),
+    ];
+    for (name, c, o, k, stride, side, residual, relu) in encoder {
+        let (wts, bias) = (rand(o * c * k * k), rand(o));
+        let mut packed = vec![0.0; Conv2d::packed_len(c, o, k)];
+        Conv2d::pack(&wts, c, o, k, &mut packed).unwrap();
+        let conv = Conv2d::new(&packed, &bias, c, k).unwrap().with_stride(stride).unwrap();
+        let (h, w) = (side * grid.h(), side * grid.w());
+        let x = match c {
+            3 => &image,
+            16 => &half,
+            _ => &feat,
+        };
+        let (ho, wo) = conv.output_dims(h, w);
+        let (mut out, mut scratch) = (vec![0.0; o * ho * wo], vec![0.0; conv.scratch_len(w)]);
+        let residual = residual.then_some(&res[..]);
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                conv.run(black_box(x), (h, w), residual, relu, 0..o, &mut out, &mut scratch)
+                    .unwrap()
+            })
+        });
+    }
 
     let x = rand(L * cells);
     let bias = [0.1f32; L];
