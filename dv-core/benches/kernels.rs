@@ -103,6 +103,38 @@ fn kernels(c: &mut Criterion) {
         })
     });
 
+    // The same on two threads, split as dv-tract could: two bands of output channels (each
+    // widens and filters the whole volume) or two bands of output levels (each reads the
+    // input levels under it).
+    let plane = ho * wo;
+    let mut two_scratch = [down_scratch.clone(), down_scratch.clone()];
+    g.bench_function("down_c16_o16_filtered_2threads_channel_bands", |b| {
+        b.iter(|| {
+            let (a, c) = strided.split_at_mut(8 * lo * plane);
+            let [s0, s1] = &mut two_scratch;
+            std::thread::scope(|s| {
+                let v = black_box(&view);
+                let f = Some(w_filter.as_slice());
+                s.spawn(move || down.run(v, f, true, 0..8, a, s0).unwrap());
+                down.run(v, f, true, 8..16, c, s1).unwrap();
+            })
+        })
+    });
+    let half = lo / 2;
+    let mut parts = [vec![0.0; 16 * half * plane], vec![0.0; 16 * (lo - half) * plane]];
+    g.bench_function("down_c16_o16_filtered_2threads_level_bands", |b| {
+        b.iter(|| {
+            let [p0, p1] = &mut parts;
+            let [s0, s1] = &mut two_scratch;
+            std::thread::scope(|s| {
+                let v = black_box(&view);
+                let f = Some(w_filter.as_slice());
+                s.spawn(move || down.run_levels(v, f, true, (0..16, 0..half), p0, s0).unwrap());
+                down.run_levels(v, f, true, (0..16, half..lo), p1, s1).unwrap();
+            })
+        })
+    });
+
     // The stride-1 conv behind it at 1/8 resolution (its f32 output in, 16 → 16, ReLU).
     let eighth = rand(16 * lo * ho * wo);
     let eighth_view = VolumeView::new(VolumeData::F32(&eighth), 16, lo, ho, wo).unwrap();

@@ -118,6 +118,26 @@ impl<'a> Conv3d<'a> {
         out: &mut [f32],
         scratch: &mut [f32],
     ) -> Result<(), Error> {
+        let levels = 0..self.output_dims(v).0;
+        self.run_levels(v, filter, relu, (outputs, levels), out, scratch)
+    }
+
+    /// [`Conv3d::run`] for output levels `levels` only: `out` holds `[outputs][levels][h'][w']`.
+    /// A band of levels reads only the input levels under it, where a band of output channels
+    /// reads (widens, filters) the whole input: the split for threads. The values are those
+    /// of [`Conv3d::run`], bit for bit.
+    pub fn run_levels(
+        &self,
+        v: &VolumeView<'_>,
+        filter: Option<&[f32]>,
+        relu: bool,
+        (outputs, levels): (Range<usize>, Range<usize>),
+        out: &mut [f32],
+        scratch: &mut [f32],
+    ) -> Result<(), Error> {
+        if levels.start > levels.end || levels.end > self.output_dims(v).0 {
+            return Err(Error::Dimensions("conv3d output levels out of range"));
+        }
         if v.channels() != self.inputs() {
             return Err(Error::Dimensions("conv3d input channels differ from the volume's"));
         }
@@ -127,16 +147,17 @@ impl<'a> Conv3d<'a> {
         if let Some(f) = filter {
             check_len("filter", f.len(), v.levels() * v.cells())?;
         }
-        let (lo, ho, wo) = self.output_dims(v);
-        check_len("conv3d output", out.len(), outputs.len() * lo * ho * wo)?;
+        let (_, ho, wo) = self.output_dims(v);
+        check_len("conv3d output", out.len(), outputs.len() * levels.len() * ho * wo)?;
         check_len("conv3d scratch", scratch.len(), self.scratch_len(v))?;
-        if !outputs.is_empty() {
+        if !outputs.is_empty() && !levels.is_empty() {
             rows_any(Job {
                 conv: *self,
                 v,
                 filter,
                 relu,
                 outputs,
+                levels,
                 out,
                 scratch,
             });
@@ -161,6 +182,8 @@ struct Job<'a, 'v> {
     filter: Option<&'a [f32]>,
     relu: bool,
     outputs: Range<usize>,
+    /// Output levels computed (`out` holds those only).
+    levels: Range<usize>,
     out: &'a mut [f32],
     scratch: &'a mut [f32],
 }
@@ -176,20 +199,21 @@ impl Rows for Job<'_, '_> {
             filter,
             relu,
             outputs,
+            levels: out_levels,
             out,
             scratch,
         } = self;
         let (levels, h, w, s) = (v.levels(), v.h(), v.w(), conv.stride());
-        let (lo, ho, wo) = conv.output_dims(v);
+        let (_, ho, wo) = conv.output_dims(v);
         let (cells, out_plane) = (h * w, ho * wo);
-        let out_volume = lo * out_plane;
+        let out_volume = out_levels.len() * out_plane;
         let len = row_len(s, w);
         let (tmp, rows) = scratch.split_at_mut(w);
         // Pseudo-channel `cd = 3·c + dl` (volume channel c, depth tap dl) keeps three slots,
         // input row y in slot (y + 1) % 3: output row oy reads rows s·oy − 1 ..= s·oy + 1, so
         // the next one reuses the last of them (stride 2) or the last two (stride 1).
         let slot = |y: usize| (y + 1) % 3;
-        for ol in 0..lo {
+        for ol in out_levels.clone() {
             for oy in 0..ho {
                 let fresh = if oy == 0 { 0 } else { 3 - s };
                 for cd in 0..3 * v.channels() {
@@ -215,7 +239,7 @@ impl Rows for Job<'_, '_> {
                     }
                 }
                 let slots = [slot(s * oy), slot(s * oy + 1), slot(s * oy + 2)];
-                let at = ol * out_plane + oy * wo;
+                let at = (ol - out_levels.start) * out_plane + oy * wo;
                 sweep(
                     &conv.conv,
                     (rows, len / s, slots),
@@ -347,6 +371,26 @@ mod tests {
             conv.run(&v, None, true, 0..2, a, &mut scratch).unwrap();
             conv.run(&v, None, true, 2..o, b, &mut scratch).unwrap();
             assert_eq!(whole, banded);
+            // Bands of levels (how dv-tract splits it across threads), laid back in place.
+            let plane = ho * wo;
+            for cut in 0..=lo {
+                for levels in [0..cut, cut..lo].into_iter().filter(|r| !r.is_empty()) {
+                    let mut band = vec![0.0f32; o * levels.len() * plane];
+                    conv.run_levels(&v, None, true, (0..o, levels.clone()), &mut band, &mut scratch)
+                        .unwrap();
+                    for (oc, got) in band.chunks_exact(levels.len() * plane).enumerate() {
+                        let want = &whole[oc * per + levels.start * plane..][..got.len()];
+                        assert!(
+                            got.iter().zip(want).all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "cut {cut}"
+                        );
+                    }
+                }
+            }
+            assert!(matches!(
+                conv.run_levels(&v, None, true, (0..o, 0..lo + 1), &mut whole, &mut scratch),
+                Err(Error::Dimensions(_))
+            ));
             // The portable tile (armv7, x86 without std) gives the dispatched tile's bits.
             let mut reference = vec![0.0f32; o * per];
             let job = Job {
@@ -355,6 +399,7 @@ mod tests {
                 filter: None,
                 relu: true,
                 outputs: 0..o,
+                levels: 0..lo,
                 out: &mut reference,
                 scratch: &mut scratch,
             };

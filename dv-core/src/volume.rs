@@ -52,6 +52,36 @@ impl Element for f16 {
     }
 }
 
+/// Widens `src` into `dst` (same length; the shorter bounds both), exactly as
+/// [`f16::to_f32`] does for every non-NaN value (a NaN stays a quiet NaN).
+///
+/// Why by hand: without the FP16 extension (the Pi 4's Cortex-A72, Cortex-A53/A57, every
+/// armv7 core) `half`'s slice conversion takes its software path, one value at a time with
+/// branches, and this runs on every read of the f16 cost volume (every aggregator pass). This
+/// form is branch-free integer work and one exact multiply, so it vectorises with whatever SIMD
+/// the caller is compiled for (the dispatched kernels inline it). On x86-64 with F16C it
+/// measured the same as `half`'s hardware path (criterion `down_c16_o16_filtered`, both bound by
+/// the loads of the 29 MB volume).
+#[inline(always)]
+pub(crate) fn widen(src: &[f16], dst: &mut [f32]) {
+    /// 2¹¹²: moves an f16 exponent (bias 15) placed in the f32 exponent field (bias 127) to
+    /// its value; exact, and it makes f16 subnormals (f32 subnormals here) normal.
+    const REBIAS: f32 = f32::from_bits((127 + 112) << 23);
+    for (d, s) in dst.iter_mut().zip(src) {
+        let h = s.to_bits() as u32;
+        let magnitude = (h & 0x7fff) << 13;
+        let finite = f32::from_bits(magnitude) * REBIAS;
+        // Exponent all ones: infinity, or NaN made quiet (as `half` does).
+        let special = magnitude | 0x7f80_0000 | if magnitude > 0x0f80_0000 { 0x0040_0000 } else { 0 };
+        let bits = if magnitude >= 0x0f80_0000 {
+            special
+        } else {
+            finite.to_bits()
+        };
+        *d = f32::from_bits(bits | (h & 0x8000) << 16);
+    }
+}
+
 /// Which volume the encoder's features are turned into.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Recipe {
@@ -271,7 +301,7 @@ impl<'a> VolumeView<'a> {
     pub(crate) fn row_f32(&self, c: usize, at: usize, filter: Option<&[f32]>, dst: &mut [f32]) {
         let (w, src) = (dst.len(), c * self.levels * self.cells() + at);
         match self.data {
-            VolumeData::F16(d) => half::slice::HalfFloatSliceExt::convert_to_f32_slice(&d[src..src + w], dst),
+            VolumeData::F16(d) => widen(&d[src..src + w], dst),
             VolumeData::F32(d) => dst.copy_from_slice(&d[src..src + w]),
         }
         if let Some(f) = filter {
@@ -289,13 +319,35 @@ impl<'a> VolumeView<'a> {
         }
         check_len("channel", out.len(), n)?;
         match self.data {
-            VolumeData::F16(d) => {
-                for (o, v) in out.iter_mut().zip(&d[c * n..(c + 1) * n]) {
-                    *o = v.to_f32();
-                }
-            }
+            VolumeData::F16(d) => widen(&d[c * n..(c + 1) * n], out),
             VolumeData::F32(d) => out.copy_from_slice(&d[c * n..(c + 1) * n]),
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::widen;
+    use half::f16;
+
+    /// Every one of the 65 536 f16 values widens to `half`'s f32, bit for bit (NaNs: to a
+    /// NaN), one at a time and as one slice (the vectorised loop).
+    #[test]
+    fn widen_is_exact_for_every_f16() {
+        let all: [f16; 65_536] = core::array::from_fn(|i| f16::from_bits(i as u16));
+        let mut out = [0.0f32; 65_536];
+        widen(&all, &mut out);
+        for (h, &got) in all.iter().zip(&out) {
+            let mut one = [0.0f32];
+            widen(core::slice::from_ref(h), &mut one);
+            let want = h.to_f32();
+            if want.is_nan() {
+                assert!(got.is_nan() && one[0].is_nan(), "{:#06x}", h.to_bits());
+            } else {
+                assert_eq!(got.to_bits(), want.to_bits(), "{:#06x}", h.to_bits());
+                assert_eq!(one[0].to_bits(), want.to_bits(), "{:#06x}", h.to_bits());
+            }
+        }
     }
 }

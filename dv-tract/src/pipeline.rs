@@ -248,8 +248,9 @@ impl Graphs<'_> {
         Ok(values)
     }
 
-    /// A peeled layer's output (through the stride-1 convolutions peeled with it), in bands
-    /// of output channels (one per thread; bit-identical to one band).
+    /// A peeled layer's output (through the stride-1 convolutions peeled with it), one band
+    /// per thread: of output channels for a pointwise layer, of output levels for the 3-D
+    /// convolutions (bit-identical to one band either way).
     fn layer(&mut self, p: &PeeledInput, v: &VolumeView<'_>, w: Option<&[f32]>) -> Result<Tensor> {
         let t0 = Instant::now();
         let filter = if p.filtered { w } else { None };
@@ -265,8 +266,9 @@ impl Graphs<'_> {
             }
             FirstLayer::Down => {
                 let k = p.down()?;
-                self.bands(&shape, k.scratch_len(v), |ch, out, sc| {
-                    k.run(v, filter, p.relu, ch, out, sc)
+                let all = 0..k.outputs();
+                self.level_bands(&shape, k.scratch_len(v), |levels, out, sc| {
+                    k.run_levels(v, filter, p.relu, (all.clone(), levels), out, sc)
                 })?
             }
         };
@@ -280,8 +282,9 @@ impl Graphs<'_> {
             let next = {
                 let view = t.try_as_plain_ram().map_err(bad)?;
                 let x = VolumeView::new(VolumeData::F32(view.as_slice::<f32>().map_err(bad)?), c, l, h, w)?;
-                self.bands(&shape, k.scratch_len(&x), |ch, out, sc| {
-                    k.run(&x, None, stage.relu, ch, out, sc)
+                let all = 0..k.outputs();
+                self.level_bands(&shape, k.scratch_len(&x), |levels, out, sc| {
+                    k.run_levels(&x, None, stage.relu, (all.clone(), levels), out, sc)
                 })?
             };
             t = next;
@@ -306,6 +309,57 @@ impl Graphs<'_> {
             let out = view.as_slice_mut::<f32>().map_err(bad)?;
             let per_output = out.len() / shape.get(1).copied().unwrap_or(1).max(1);
             in_bands(self.threads, out, per_output, scratch, f)?;
+        }
+        Ok(t)
+    }
+
+    /// A peeled 3-D convolution's output of `shape` (`[1, O, L', h', w']`) computed by `f` in
+    /// bands of its output levels, one per thread, `f` given `scratch` f32s: a band reads only
+    /// the input levels under it, where bands of output channels would each widen and filter
+    /// the whole input volume. Bit-identical to one band (`dv_core::Conv3d::run_levels`).
+    fn level_bands<F>(&self, shape: &[usize], scratch: usize, f: F) -> Result<Tensor>
+    where
+        F: Fn(std::ops::Range<usize>, &mut [f32], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
+    {
+        let bad = |e| Error::Input(format!("a peeled layer's output: {e}"));
+        let &[_, o, lo, ho, wo] = shape else {
+            return Err(dv_core::Error::Dimensions("a peeled 3-D layer's output is 5-D").into());
+        };
+        let plane = ho * wo;
+        let mut t = Tensor::zero::<f32>(shape).map_err(bad)?;
+        {
+            let mut view = t.try_as_plain_ram_mut().map_err(bad)?;
+            let out = view.as_slice_mut::<f32>().map_err(bad)?;
+            let bands = self.threads.clamp(1, lo.max(1));
+            if bands == 1 {
+                f(0..lo, out, &mut vec![0.0; scratch])?;
+            } else {
+                let per = lo.div_ceil(bands);
+                let ranges: Vec<_> = (0..lo).step_by(per).map(|l| l..(l + per).min(lo)).collect();
+                let parts = std::thread::scope(|s| {
+                    let f = &f;
+                    let jobs: Vec<_> = ranges
+                        .iter()
+                        .map(|r| {
+                            let r = r.clone();
+                            s.spawn(move || {
+                                let mut part = vec![0.0f32; o * r.len() * plane];
+                                f(r, &mut part, &mut vec![0.0; scratch]).map(|()| part)
+                            })
+                        })
+                        .collect();
+                    jobs.into_iter()
+                        .map(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                        .collect::<std::result::Result<Vec<_>, _>>()
+                })?;
+                // Each band holds `[O][its levels][h'][w']`: lay its channels back in place.
+                for (r, part) in ranges.iter().zip(&parts) {
+                    let n = r.len() * plane;
+                    for (oc, src) in part.chunks_exact(n).enumerate() {
+                        out[(oc * lo + r.start) * plane..][..n].copy_from_slice(src);
+                    }
+                }
+            }
         }
         Ok(t)
     }
