@@ -348,9 +348,7 @@ impl Graphs<'_> {
                             })
                         })
                         .collect();
-                    jobs.into_iter()
-                        .map(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
-                        .collect::<std::result::Result<Vec<_>, _>>()
+                    join_bands(jobs)
                 })?;
                 // Each band holds `[O][its levels][h'][w']`: lay its channels back in place.
                 for (r, part) in ranges.iter().zip(&parts) {
@@ -466,7 +464,7 @@ impl Aggregator for Graphs<'_> {
                         s.spawn(move || dv_core::regress::regress_rows::<L>(cost, grid, pixels, rows, d, u))
                     })
                     .collect();
-                join_bands(jobs)
+                join_bands(jobs).map(drop)
             })
         };
         self.regress_time += t0.elapsed();
@@ -507,7 +505,7 @@ where
                 s.spawn(move || f(range, band, &mut sc[..scratch]))
             })
             .collect();
-        join_bands(jobs)
+        join_bands(jobs).map(drop)
     })
 }
 
@@ -683,13 +681,15 @@ fn run_steps(
     Ok(values)
 }
 
-/// Waits for every band of a `dv-core` kernel split across threads; the first error wins. A
-/// panic in a band is a bug in dv-core: it is passed on rather than hidden.
-fn join_bands(
-    jobs: Vec<std::thread::ScopedJoinHandle<'_, std::result::Result<(), dv_core::Error>>>,
-) -> std::result::Result<(), dv_core::Error> {
+/// Waits for every band of a `dv-core` kernel split across threads and returns their results
+/// in order; the first error wins. A panic in a band is a bug in dv-core: it is passed on
+/// rather than hidden.
+fn join_bands<T>(
+    jobs: Vec<std::thread::ScopedJoinHandle<'_, std::result::Result<T, dv_core::Error>>>,
+) -> std::result::Result<Vec<T>, dv_core::Error> {
     jobs.into_iter()
-        .try_for_each(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+        .map(|j| j.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+        .collect()
 }
 
 /// The graphs' input shapes for `channels`: the images `[1,3,H,W]`, the volume
