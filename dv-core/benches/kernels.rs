@@ -7,7 +7,7 @@ use dv_core::ddim::{EpsCoef, StepCoef};
 use dv_core::volume::{build, Features, Recipe};
 use dv_core::{
     filter, regress, twohot, Conv2d, Conv3d, Grid, Head, Map, NoiseSource, Pcg32, Pixels, Pointwise, Schedule,
-    VolumeData, VolumeView,
+    VolumeData, VolumeView, Winograd, Winograd3d,
 };
 use half::f16;
 use std::hint::black_box;
@@ -154,6 +154,25 @@ fn kernels(c: &mut Criterion) {
         })
     });
 
+    // The same by Winograd's F(4×4, 3×3) over rows and columns.
+    let mut wino_packed = vec![0.0; Winograd3d::packed_len(16, 16)];
+    Winograd3d::pack(&down_w, 16, 16, &mut wino_packed).unwrap();
+    let wino = Winograd3d::new(&wino_packed, &down_b, 16).unwrap();
+    let mut wino_scratch = vec![0.0; wino.scratch_len(&eighth_view)];
+    g.bench_function("winograd3d_c16_o16_eighth", |b| {
+        b.iter(|| {
+            wino.run_levels(
+                black_box(&eighth_view),
+                None,
+                true,
+                (0..16, 0..lo),
+                &mut strided,
+                &mut wino_scratch,
+            )
+            .unwrap()
+        })
+    });
+
     // The reference encoder's convs: (name, C, O, k, stride, input side in 1/4-res cells,
     // residual, ReLU).
     let (feat, res) = (rand(32 * cells), rand(32 * cells));
@@ -190,6 +209,28 @@ fn kernels(c: &mut Criterion) {
             })
         });
     }
+
+    // The residual block's conv again, by Winograd's F(4×4, 3×3).
+    let (wts, bias) = (rand(32 * 32 * 9), rand(32));
+    let mut packed = vec![0.0; Winograd::packed_len(32, 32)];
+    Winograd::pack(&wts, 32, 32, &mut packed).unwrap();
+    let conv = Winograd::new(&packed, &bias, 32).unwrap();
+    let (h, w) = (grid.h(), grid.w());
+    let (mut out, mut scratch) = (vec![0.0; 32 * h * w], vec![0.0; conv.scratch_len()]);
+    g.bench_function("winograd_c32_o32_k3_residual", |b| {
+        b.iter(|| {
+            conv.run(
+                black_box(&feat),
+                (h, w),
+                Some(&res),
+                true,
+                0..32,
+                &mut out,
+                &mut scratch,
+            )
+            .unwrap()
+        })
+    });
 
     let x = rand(L * cells);
     let bias = [0.1f32; L];

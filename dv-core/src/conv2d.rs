@@ -30,7 +30,7 @@ use crate::error::{check_len, Error};
 use core::ops::Range;
 
 /// Output channels per block of packed weights (the widest register tile's height).
-const BLOCK: usize = 8;
+pub(crate) const BLOCK: usize = 8;
 /// Columns of the widest register tile: rows are padded to a multiple of it.
 const MAX_COLS: usize = 32;
 
@@ -96,6 +96,19 @@ impl<'a> Conv2d<'a> {
             k,
             stride: 1,
         })
+    }
+
+    /// A 1×1 convolution over `packed` (as [`Conv2d::pack`] writes it for `bias.len()` outputs)
+    /// whose caller has checked the lengths and values: [`crate::winograd`]'s per-point
+    /// products, made once per tile row.
+    pub(crate) fn pointwise_unchecked(packed: &'a [f32], bias: &'a [f32], inputs: usize) -> Self {
+        Conv2d {
+            packed,
+            bias,
+            inputs,
+            k: 1,
+            stride: 1,
+        }
     }
 
     /// The same convolution with stride `stride` (1 or 2) on both axes.
@@ -311,25 +324,34 @@ impl Rows for Job<'_, '_> {
             }
             let slots = core::array::from_fn(|i| (conv.stride * y + i) % k);
             let at = y * wo;
-            sweep(conv, (scratch, wp, slots), &outputs, wo, &tile, |oc, x0, acc| {
-                let dst = &mut out[(oc - outputs.start) * ho * wo + at + x0..][..acc.len()];
-                let res = residual.map(|r| &r[oc * ho * wo + at + x0..][..acc.len()]);
-                for (i, (d, &a)) in dst.iter_mut().zip(acc).enumerate() {
-                    let mut v = a;
-                    if let Some(r) = res {
-                        v += r[i];
+            sweep(
+                conv,
+                (scratch, wp, slots),
+                &outputs,
+                wo,
+                &tile,
+                true,
+                |oc, x0, acc, cols| {
+                    let acc = &acc[..cols];
+                    let dst = &mut out[(oc - outputs.start) * ho * wo + at + x0..][..acc.len()];
+                    let res = residual.map(|r| &r[oc * ho * wo + at + x0..][..acc.len()]);
+                    for (i, (d, &a)) in dst.iter_mut().zip(acc).enumerate() {
+                        let mut v = a;
+                        if let Some(r) = res {
+                            v += r[i];
+                        }
+                        *d = if relu { v.max(0.0) } else { v };
                     }
-                    *d = if relu { v.max(0.0) } else { v };
-                }
-            });
+                },
+            );
         }
     }
 }
 
 /// The tiles of one output row: every block of `CO` output channels that meets `outputs`,
 /// every `XT` of the `wo` columns, over `rows` (scratch rows `wp` apart, the row taps in
-/// physical rows `slots`); `store(channel, first column, values)` takes each channel's sums
-/// plus its bias.
+/// physical rows `slots`); `store(channel, first column, sums, columns)` takes each channel's
+/// sums (plus its bias when `add_bias`), of which the first `columns` are in the row.
 #[inline(always)]
 pub(crate) fn sweep<const CO: usize, const XT: usize>(
     conv: &Conv2d<'_>,
@@ -337,7 +359,8 @@ pub(crate) fn sweep<const CO: usize, const XT: usize>(
     outputs: &Range<usize>,
     wo: usize,
     tile: &impl Fn(Tile<'_>, &mut [[f32; XT]; CO]),
-    mut store: impl FnMut(usize, usize, &[f32]),
+    add_bias: bool,
+    mut store: impl FnMut(usize, usize, &[f32; XT], usize),
 ) {
     let taps = conv.inputs * conv.k * conv.k;
     // The tile writes its sums here: returned by value they went through `memcpy` (7 % of a
@@ -365,8 +388,10 @@ pub(crate) fn sweep<const CO: usize, const XT: usize>(
             let cols = XT.min(wo - x0);
             for (j, a) in acc.iter_mut().enumerate() {
                 if let Some(&b) = conv.bias.get(o + j).filter(|_| outputs.contains(&(o + j))) {
-                    a.iter_mut().for_each(|v| *v += b);
-                    store(o + j, x0, &a[..cols]);
+                    if add_bias {
+                        a.iter_mut().for_each(|v| *v += b);
+                    }
+                    store(o + j, x0, a, cols);
                 }
             }
             x0 += XT;
@@ -464,13 +489,14 @@ macro_rules! simd_tile {
         #[target_feature(enable = $feat)]
         fn $tile<const K: usize, const S: usize>(t: Tile<'_>, out: &mut [[f32; $lanes * $vecs]; $co]) {
             // Every tap reads `rows[r·wp + x0 + off..][..$lanes·$vecs]` with `r < C·K·S` (its
-            // slot `< K`) and `off ≤ (K − 1) / S`: one check here instead of two per tap (their
+            // slot `< K`) and `off ≤ (K − 1) / S` (the last row may end short of `wp`: the
+            // Winograd products' rows interleave): one check here instead of two per tap (their
             // compares and branches left the FMA pipes short of issue slots on Zen 3).
             let span = $lanes * $vecs;
             assert!(
                 t.slots[..K].iter().all(|&s| s < K)
                     && t.x0 + (K - 1) / S + span <= t.wp
-                    && t.inputs * K * S * t.wp <= t.rows.len(),
+                    && (t.inputs * K * S - 1) * t.wp + t.x0 + (K - 1) / S + span <= t.rows.len(),
                 "conv2d tile outside its scratch rows"
             );
             let mut acc: [[$v; $vecs]; $co] = [[$zero; $vecs]; $co];

@@ -246,7 +246,9 @@ impl Rows for Job<'_, '_> {
                     &outputs,
                     wo,
                     &tile,
-                    |oc, x0, sums| {
+                    true,
+                    |oc, x0, sums, cols| {
+                        let sums = &sums[..cols];
                         let dst = &mut out[(oc - outputs.start) * out_volume + at + x0..][..sums.len()];
                         for (d, &v) in dst.iter_mut().zip(sums) {
                             *d = if relu { v.max(0.0) } else { v };

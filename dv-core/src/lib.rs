@@ -69,6 +69,7 @@ mod simd;
 pub mod twohot;
 pub mod upsample;
 pub mod volume;
+pub mod winograd;
 pub mod workspace;
 
 pub use config::{Config, EpsFrom, Preset, Start};
@@ -86,6 +87,7 @@ pub use sampler::{Aggregator, Sampler, StepReport};
 pub use schedule::{Schedule, MAX_STEPS, T};
 pub use upsample::UpsampleHead;
 pub use volume::{Features, Recipe, VolumeData, VolumeView};
+pub use winograd::{Winograd, Winograd3d};
 pub use workspace::Workspace;
 
 /// Helpers of the unit tests.

@@ -586,8 +586,13 @@ pub(crate) enum Value {
 /// One 2-D convolution of [`PeeledConvs`], with the residual add and ReLU after it.
 #[derive(Debug, Clone)]
 pub(crate) struct ConvStep {
-    /// The weights packed for `dv_core::conv2d` ([`dv_core::Conv2d::pack`]).
+    /// The weights packed for `dv_core::conv2d` ([`dv_core::Conv2d::pack`]), or for
+    /// `dv_core::winograd` ([`dv_core::Winograd::pack`]) when `winograd`.
     pub(crate) packed: Vec<f32>,
+    /// Whether it runs as Winograd's `F(4×4, 3×3)` (every 3×3 stride-1 step: ~1.5× faster
+    /// than the direct tiles on the reference encoder's 32 → 32 convolutions, criterion
+    /// `conv2d_c32_o32_k3_residual` vs `winograd_c32_o32_k3_residual`).
+    pub(crate) winograd: bool,
     /// One per output channel.
     pub(crate) bias: Vec<f32>,
     /// Input channels.
@@ -618,10 +623,19 @@ impl ConvStep {
         input_hw: (usize, usize),
         dims: [usize; 3],
     ) -> Option<ConvStep> {
-        let mut packed = vec![0.0; dv_core::Conv2d::packed_len(inputs, dims[0], k)];
-        dv_core::Conv2d::pack(weights, inputs, dims[0], k, &mut packed).ok()?;
+        let winograd = k == 3 && stride == 1;
+        let packed = if winograd {
+            let mut packed = vec![0.0; dv_core::Winograd::packed_len(inputs, dims[0])];
+            dv_core::Winograd::pack(weights, inputs, dims[0], &mut packed).ok()?;
+            packed
+        } else {
+            let mut packed = vec![0.0; dv_core::Conv2d::packed_len(inputs, dims[0], k)];
+            dv_core::Conv2d::pack(weights, inputs, dims[0], k, &mut packed).ok()?;
+            packed
+        };
         let step = ConvStep {
             packed,
+            winograd,
             bias,
             inputs,
             k,
@@ -632,13 +646,59 @@ impl ConvStep {
             relu: false,
             dims,
         };
-        let conv = step.conv().ok()?;
-        (conv.output_dims(input_hw.0, input_hw.1) == (dims[1], dims[2])).then_some(step)
+        let output_hw = match step.kernel().ok()? {
+            Kernel::Direct(conv) => conv.output_dims(input_hw.0, input_hw.1),
+            Kernel::Winograd(_) => input_hw,
+        };
+        (output_hw == (dims[1], dims[2])).then_some(step)
     }
 
     /// The `dv-core` view of it.
-    pub(crate) fn conv(&self) -> std::result::Result<dv_core::Conv2d<'_>, dv_core::Error> {
-        dv_core::Conv2d::new(&self.packed, &self.bias, self.inputs, self.k)?.with_stride(self.stride)
+    pub(crate) fn kernel(&self) -> std::result::Result<Kernel<'_>, dv_core::Error> {
+        Ok(if self.winograd {
+            Kernel::Winograd(dv_core::Winograd::new(&self.packed, &self.bias, self.inputs)?)
+        } else {
+            Kernel::Direct(
+                dv_core::Conv2d::new(&self.packed, &self.bias, self.inputs, self.k)?.with_stride(self.stride)?,
+            )
+        })
+    }
+}
+
+/// A [`ConvStep`]'s kernel in `dv-core`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Kernel<'a> {
+    /// The direct register tiles.
+    Direct(dv_core::Conv2d<'a>),
+    /// Winograd's `F(4×4, 3×3)`.
+    Winograd(dv_core::Winograd<'a>),
+}
+
+impl Kernel<'_> {
+    /// f32s of scratch a run over rows `w` wide needs.
+    pub(crate) fn scratch_len(&self, w: usize) -> usize {
+        match self {
+            Kernel::Direct(c) => c.scratch_len(w),
+            Kernel::Winograd(c) => c.scratch_len(),
+        }
+    }
+
+    /// `dv_core::Conv2d::run` (the same contract for both kernels).
+    #[allow(clippy::too_many_arguments)] // the kernels' own arguments
+    pub(crate) fn run(
+        &self,
+        x: &[f32],
+        hw: (usize, usize),
+        residual: Option<&[f32]>,
+        relu: bool,
+        outputs: std::ops::Range<usize>,
+        out: &mut [f32],
+        scratch: &mut [f32],
+    ) -> std::result::Result<(), dv_core::Error> {
+        match self {
+            Kernel::Direct(c) => c.run(x, hw, residual, relu, outputs, out, scratch),
+            Kernel::Winograd(c) => c.run(x, hw, residual, relu, outputs, out, scratch),
+        }
     }
 }
 

@@ -650,7 +650,7 @@ fn run_steps(
     let mut values: Vec<Option<Vec<f32>>> = vec![None; steps.len()];
     for (n, &i) in which.iter().enumerate() {
         let s = &steps[i];
-        let conv = s.conv()?;
+        let conv = s.kernel()?;
         let [o, ho, wo] = s.dims;
         let (h, w) = s.input_hw;
         let get = |v: Value| match v {
