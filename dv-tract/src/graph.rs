@@ -182,21 +182,25 @@ pub(crate) struct PeeledInput {
 }
 
 /// A stride-1 3×3×3 convolution (zero padding 1) of the f32 output before it, run in
-/// `dv_core::conv3d`: tract runs it as a matrix product over a lazily built im2col matrix.
+/// `dv_core::winograd` (`Winograd3d`): tract runs it as a matrix product over a lazily built
+/// im2col matrix, and Winograd's `F(4×4, 3×3)` over rows and columns is ~2× the direct
+/// `dv_core::conv3d` tiles (criterion `conv3d_c16_o16_eighth` vs `winograd3d_c16_o16_eighth`).
 #[derive(Debug, Clone)]
 pub(crate) struct Stage {
-    /// `[O][C][3][3][3]` as `dv_core::Conv3d::pack` packs them.
+    /// `[O][C][3][3][3]` as `dv_core::Winograd3d::pack` packs them.
     pub(crate) weights: Vec<f32>,
     /// `[O]`.
     pub(crate) bias: Vec<f32>,
+    /// Input channels `C`.
+    pub(crate) inputs: usize,
     /// A ReLU fused into its write.
     pub(crate) relu: bool,
 }
 
 impl Stage {
     /// The `dv-core` view of it.
-    pub(crate) fn conv(&self) -> std::result::Result<dv_core::Conv3d<'_>, dv_core::Error> {
-        conv3d(&self.weights, &self.bias)
+    pub(crate) fn conv(&self) -> std::result::Result<dv_core::Winograd3d<'_>, dv_core::Error> {
+        dv_core::Winograd3d::new(&self.weights, &self.bias, self.inputs)
     }
 }
 
@@ -295,13 +299,15 @@ impl PeeledInput {
             {
                 break;
             }
-            let Some(weights) = packed3d(&weights, c, o) else {
+            let mut packed = vec![0.0; dv_core::Winograd3d::packed_len(c, o)];
+            if dv_core::Winograd3d::pack(&weights, c, o, &mut packed).is_err() {
                 break;
-            };
+            }
             let relu = relu_after(next);
             self.then.push(Stage {
-                weights,
+                weights: packed,
                 bias,
+                inputs: c,
                 relu: relu.is_some(),
             });
             self.shape = shape;
