@@ -24,6 +24,12 @@ pub trait Element: Copy + Default + Send + Sync + 'static {
             *d = Self::from_f32(v);
         }
     }
+    /// Runs a checked volume build (`build_channels`) into this type.
+    #[doc(hidden)]
+    #[allow(private_interfaces)] // sealed by the crate-private argument
+    fn fill(job: Build<'_, Self>) {
+        fill(job)
+    }
 }
 
 impl Element for f32 {
@@ -47,8 +53,55 @@ impl Element for f16 {
         f16::to_f32(self)
     }
     fn from_f32_slice(src: &[f32], dst: &mut [Self]) {
-        // Vector conversions (F16C / FP16 where `half` detects them), same rounding.
-        half::slice::HalfFloatSliceExt::convert_from_f32_slice(dst, src);
+        narrow(src, dst);
+    }
+    #[allow(private_interfaces)]
+    fn fill(job: Build<'_, Self>) {
+        fill_f16_any(job)
+    }
+}
+
+/// Rounds `src` into `dst` (same length; the shorter bounds both) to nearest, ties to even,
+/// exactly as [`f16::from_f32`] does for every f32 (NaNs keep `half`'s quiet bit and top
+/// payload bits).
+///
+/// Why by hand: `half`'s slice conversion is a hardware one only where it detects F16C or
+/// FP16 at run time, and otherwise (the Pi 4's Cortex-A72, armv7, `no_std` builds) converts one
+/// value at a time with branches; the volume build rounds all 29.5 MB of the volume (640×480)
+/// once a frame. This form is integer work and one float add, branch-free, so it vectorises
+/// (the rounding of f16 subnormals is the float add's own, round to nearest even).
+#[inline]
+pub(crate) fn narrow(src: &[f32], dst: &mut [f16]) {
+    // The smallest f32 magnitude that overflows f16's range when rounded: 65520.
+    const OVERFLOW: u32 = 0x477f_f000;
+    // Below 2⁻¹⁴ the result is subnormal (or zero) in f16.
+    const NORMAL: u32 = 113 << 23;
+    // 0.5 (as f32): adding it to |v| < 2⁻¹⁴ puts v's f16 subnormal mantissa, rounded to
+    // nearest even by the addition itself, in the low bits.
+    const DENORMAL_MAGIC: f32 = 0.5;
+    for (d, &v) in dst.iter_mut().zip(src) {
+        let x = v.to_bits();
+        let sign = (x >> 16) & 0x8000;
+        let a = x & 0x7fff_ffff;
+        // Normal f16: rebias the exponent, round the 13 dropped bits to nearest even.
+        let odd = (a >> 13) & 1;
+        let normal = (a.wrapping_sub((127 - 15) << 23).wrapping_add(0x0fff + odd)) >> 13;
+        let subnormal = (f32::from_bits(a) + DENORMAL_MAGIC)
+            .to_bits()
+            .wrapping_sub(DENORMAL_MAGIC.to_bits());
+        let special = if a > 0x7f80_0000 {
+            0x7e00 | ((a & 0x007f_ffff) >> 13) // NaN: quiet, top payload bits
+        } else {
+            0x7c00 // infinity, and finite values past f16's range
+        };
+        let bits = if a >= OVERFLOW {
+            special
+        } else if a < NORMAL {
+            subnormal
+        } else {
+            normal
+        };
+        *d = f16::from_bits((bits | sign) as u16);
     }
 }
 
@@ -161,6 +214,37 @@ pub fn build_channels<T: Element>(
     if levels == 0 {
         return Err(Error::Dimensions("levels must be non-zero"));
     }
+    T::fill(Build {
+        recipe,
+        feats,
+        levels,
+        channels,
+        out,
+    });
+    Ok(())
+}
+
+/// [`build_channels`]' arguments, checked.
+pub(crate) struct Build<'a, T> {
+    recipe: &'a Recipe,
+    feats: &'a Features<'a>,
+    levels: usize,
+    channels: core::ops::Range<usize>,
+    out: &'a mut [T],
+}
+
+/// [`build_channels`]' loops (inlined into the dispatched copies).
+#[inline(always)]
+fn fill<T: Element>(job: Build<'_, T>) {
+    let Build {
+        recipe,
+        feats,
+        levels,
+        channels,
+        out,
+    } = job;
+    let (h, w) = (feats.h, feats.w);
+    let plane = h * w;
     // Zero only where x < l (everything else is written below).
     for row in out.chunks_exact_mut(w).enumerate().map(|(i, r)| (i / h % levels, r)) {
         let (l, r) = row;
@@ -219,8 +303,19 @@ pub fn build_channels<T: Element>(
             }
         }
     }
-    Ok(())
 }
+
+/// [`fill`] into f16.
+#[inline(always)]
+fn fill_f16(job: Build<'_, f16>) {
+    fill(job)
+}
+
+crate::simd::simd_dispatch!(
+    /// [`fill_f16`] for the best instruction set the CPU has (the same bits either way: the
+    /// sums run in one order, and [`narrow`] is exact).
+    fn fill_f16_any(job: Build<'_, f16>) => fill_f16
+);
 
 /// The stored elements of a volume.
 #[derive(Debug, Clone, Copy)]
@@ -330,6 +425,36 @@ impl<'a> VolumeView<'a> {
 mod tests {
     use super::widen;
     use half::f16;
+
+    /// f32s round to `half`'s f16, bit for bit: every f16 value, the midpoints between
+    /// neighbours and their f32 neighbours (the ties and near-ties), and a sweep of every
+    /// 4099th f32 bit pattern (subnormals, overflow, infinities, NaNs), one at a time and as
+    /// one slice.
+    #[test]
+    fn narrow_rounds_as_half_does() {
+        let mut inputs = Vec::new();
+        for h in 0..=0xffffu32 {
+            let v = f16::from_bits(h as u16).to_f32();
+            let next = f16::from_bits((h + 1) as u16).to_f32();
+            inputs.push(v);
+            if v.is_finite() && next.is_finite() && h & 0x7fff != 0x7bff && h != 0x7fff {
+                let mid = ((f64::from(v) + f64::from(next)) / 2.0) as f32;
+                let b = mid.to_bits();
+                inputs.extend([mid, f32::from_bits(b + 1), f32::from_bits(b.saturating_sub(1))]);
+            }
+        }
+        inputs.extend((0..=u32::MAX).step_by(4099).map(f32::from_bits));
+        inputs.extend([65504.0, 65519.99, 65520.0, f32::MAX, f32::MIN_POSITIVE, 1e-8, -1e-8]);
+        let mut out = vec![f16::ZERO; inputs.len()];
+        super::narrow(&inputs, &mut out);
+        for (&v, got) in inputs.iter().zip(&out) {
+            let mut one = [f16::ZERO];
+            super::narrow(&[v], &mut one);
+            let want = f16::from_f32(v);
+            assert_eq!(got.to_bits(), want.to_bits(), "{v:e} ({:#010x})", v.to_bits());
+            assert_eq!(one[0].to_bits(), got.to_bits(), "{:#010x}", v.to_bits());
+        }
+    }
 
     /// Every one of the 65 536 f16 values widens to `half`'s f32, bit for bit (NaNs: to a
     /// NaN), one at a time and as one slice (the vectorised loop).
