@@ -205,16 +205,17 @@ pub(crate) fn padded(w: usize, extra: usize) -> usize {
     w.div_ceil(MAX_COLS) * MAX_COLS + extra
 }
 
-/// One call's arguments, checked.
-struct Job<'c, 'a> {
-    conv: &'c Conv2d<'a>,
-    x: &'c [f32],
-    dims: (usize, usize),
-    residual: Option<&'c [f32]>,
-    relu: bool,
-    outputs: Range<usize>,
-    out: &'c mut [f32],
-    scratch: &'c mut [f32],
+/// One call's arguments, checked: for [`Conv2d`] and for [`crate::winograd::Winograd`]
+/// (`K`), which share [`Conv2d::run`]'s contract.
+pub(crate) struct Job<'c, K> {
+    pub(crate) conv: &'c K,
+    pub(crate) x: &'c [f32],
+    pub(crate) dims: (usize, usize),
+    pub(crate) residual: Option<&'c [f32]>,
+    pub(crate) relu: bool,
+    pub(crate) outputs: Range<usize>,
+    pub(crate) out: &'c mut [f32],
+    pub(crate) scratch: &'c mut [f32],
 }
 
 /// The rows on the widest tile the CPU's registers hold: 8 channels × 32 columns (16 of 32
@@ -264,7 +265,7 @@ pub(crate) trait Rows {
     fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>, &mut [[f32; XT]; CO]));
 }
 
-impl Rows for Job<'_, '_> {
+impl Rows for Job<'_, Conv2d<'_>> {
     /// Keeps each channel's last `k` padded input rows in the scratch (a ring: each output row
     /// gathers only the rows it does not share with the one before), then runs the tiles of
     /// every block of output channels that meets `outputs`.

@@ -135,32 +135,9 @@ impl<'a> Conv3d<'a> {
         out: &mut [f32],
         scratch: &mut [f32],
     ) -> Result<(), Error> {
-        if levels.start > levels.end || levels.end > self.output_dims(v).0 {
-            return Err(Error::Dimensions("conv3d output levels out of range"));
-        }
-        if v.channels() != self.inputs() {
-            return Err(Error::Dimensions("conv3d input channels differ from the volume's"));
-        }
-        if outputs.start > outputs.end || outputs.end > self.outputs() {
-            return Err(Error::Dimensions("conv3d output channels out of range"));
-        }
-        if let Some(f) = filter {
-            check_len("filter", f.len(), v.levels() * v.cells())?;
-        }
-        let (_, ho, wo) = self.output_dims(v);
-        check_len("conv3d output", out.len(), outputs.len() * levels.len() * ho * wo)?;
-        check_len("conv3d scratch", scratch.len(), self.scratch_len(v))?;
-        if !outputs.is_empty() && !levels.is_empty() {
-            rows_any(Job {
-                conv: *self,
-                v,
-                filter,
-                relu,
-                outputs,
-                levels,
-                out,
-                scratch,
-            });
+        let shape = (self.inputs(), self.outputs(), self.output_dims(v), self.scratch_len(v));
+        if let Some(job) = Job::checked(self, shape, v, filter, relu, (outputs, levels), out, scratch)? {
+            rows_any(job);
         }
         Ok(())
     }
@@ -175,20 +152,62 @@ fn row_len(stride: usize, w: usize) -> usize {
     }
 }
 
-/// A convolution with its lengths checked.
-struct Job<'a, 'v> {
-    conv: Conv3d<'a>,
-    v: &'a VolumeView<'v>,
-    filter: Option<&'a [f32]>,
-    relu: bool,
-    outputs: Range<usize>,
+/// A convolution with its lengths checked: for [`Conv3d`] and for
+/// [`crate::winograd::Winograd3d`] (`K`), which share [`Conv3d::run_levels`]' contract.
+pub(crate) struct Job<'c, 'v, K> {
+    pub(crate) conv: &'c K,
+    pub(crate) v: &'c VolumeView<'v>,
+    pub(crate) filter: Option<&'c [f32]>,
+    pub(crate) relu: bool,
+    pub(crate) outputs: Range<usize>,
     /// Output levels computed (`out` holds those only).
-    levels: Range<usize>,
-    out: &'a mut [f32],
-    scratch: &'a mut [f32],
+    pub(crate) levels: Range<usize>,
+    pub(crate) out: &'c mut [f32],
+    pub(crate) scratch: &'c mut [f32],
 }
 
-impl Rows for Job<'_, '_> {
+impl<'c, 'v, K> Job<'c, 'v, K> {
+    /// A call of `conv` (from `inputs` to `total` channels, output `(levels, h, w)` `dims` for
+    /// `v`, `need` f32s of scratch), its arguments checked; `None` when it computes nothing.
+    #[allow(clippy::too_many_arguments)] // the run's own arguments
+    pub(crate) fn checked(
+        conv: &'c K,
+        (inputs, total, (out_levels, ho, wo), need): (usize, usize, (usize, usize, usize), usize),
+        v: &'c VolumeView<'v>,
+        filter: Option<&'c [f32]>,
+        relu: bool,
+        (outputs, levels): (Range<usize>, Range<usize>),
+        out: &'c mut [f32],
+        scratch: &'c mut [f32],
+    ) -> Result<Option<Self>, Error> {
+        if levels.start > levels.end || levels.end > out_levels {
+            return Err(Error::Dimensions("3-D conv output levels out of range"));
+        }
+        if v.channels() != inputs {
+            return Err(Error::Dimensions("3-D conv input channels differ from the volume's"));
+        }
+        if outputs.start > outputs.end || outputs.end > total {
+            return Err(Error::Dimensions("3-D conv output channels out of range"));
+        }
+        if let Some(f) = filter {
+            check_len("filter", f.len(), v.levels() * v.cells())?;
+        }
+        check_len("3-D conv output", out.len(), outputs.len() * levels.len() * ho * wo)?;
+        check_len("3-D conv scratch", scratch.len(), need)?;
+        Ok((!outputs.is_empty() && !levels.is_empty()).then_some(Job {
+            conv,
+            v,
+            filter,
+            relu,
+            outputs,
+            levels,
+            out,
+            scratch,
+        }))
+    }
+}
+
+impl Rows for Job<'_, '_, Conv3d<'_>> {
     /// One output row at a time: gather the input rows it does not share with the row
     /// before into the scratch, then run the tiles.
     #[inline(always)]
@@ -396,7 +415,7 @@ mod tests {
             // The portable tile (armv7, x86 without std) gives the dispatched tile's bits.
             let mut reference = vec![0.0f32; o * per];
             let job = Job {
-                conv,
+                conv: &conv,
                 v: &v,
                 filter: None,
                 relu: true,

@@ -30,7 +30,8 @@
 
 #[cfg(test)]
 use crate::conv2d::portable;
-use crate::conv2d::{rows_any, sweep, Conv2d, Rows, Tile, BLOCK};
+use crate::conv2d::{rows_any, sweep, Conv2d, Job, Rows, Tile, BLOCK};
+use crate::conv3d::Job as Job3d;
 use crate::error::{check_len, Error};
 use crate::volume::{VolumeData, VolumeView};
 use core::ops::Range;
@@ -78,38 +79,16 @@ impl<'a> Winograd<'a> {
             packed.len(),
             Self::packed_len(inputs, outputs),
         )?;
-        let per_point = Conv2d::packed_len(inputs, outputs, 1);
-        for (xi, point) in packed.chunks_exact_mut(per_point).enumerate() {
-            let (a, b) = (xi % 6, xi / 6); // point `xi`: row `xi % 6`, column `xi / 6`
-            for (blk, block) in point.chunks_exact_mut(BLOCK * inputs).enumerate() {
-                for (c, lanes) in block.chunks_exact_mut(BLOCK).enumerate() {
-                    for (j, p) in lanes.iter_mut().enumerate() {
-                        let o = blk * BLOCK + j;
-                        *p = match weights.get((o * inputs + c) * 9..(o * inputs + c + 1) * 9) {
-                            Some(g) if o < outputs => transformed(g, a, b),
-                            _ => 0.0,
-                        };
-                    }
-                }
-            }
-        }
+        pack_points(packed, inputs, outputs, |o, c| {
+            weights.get((o * inputs + c) * 9..(o * inputs + c + 1) * 9)
+        });
         Ok(())
     }
 
     /// A convolution from `inputs` channels to `bias.len()` over `packed` (as
     /// [`Winograd::pack`] wrote it); all finite.
     pub fn new(packed: &'a [f32], bias: &'a [f32], inputs: usize) -> Result<Self, Error> {
-        if inputs == 0 || bias.is_empty() {
-            return Err(Error::Dimensions("winograd convolutions need channels"));
-        }
-        check_len(
-            "winograd packed weights",
-            packed.len(),
-            Self::packed_len(inputs, bias.len()),
-        )?;
-        if !packed.iter().chain(bias).all(|w| w.is_finite()) {
-            return Err(Error::NonFinite("winograd weights"));
-        }
+        check_weights(packed, bias, inputs, Self::packed_len(inputs, bias.len()))?;
         Ok(Winograd { packed, bias, inputs })
     }
 
@@ -203,25 +182,15 @@ impl<'a> Winograd3d<'a> {
             packed.len(),
             Self::packed_len(inputs, outputs),
         )?;
-        let per_point = Conv2d::packed_len(3 * inputs, outputs, 1);
-        for (rot, rotation) in packed.chunks_exact_mut(POINTS * per_point).enumerate() {
-            for (xi, point) in rotation.chunks_exact_mut(per_point).enumerate() {
-                let (a, b) = (xi % 6, xi / 6);
-                for (blk, block) in point.chunks_exact_mut(BLOCK * 3 * inputs).enumerate() {
-                    for (r, lanes) in block.chunks_exact_mut(BLOCK).enumerate() {
-                        let (slot, c) = (r / inputs, r % inputs);
-                        let dz = (slot + 3 - rot) % 3;
-                        for (j, p) in lanes.iter_mut().enumerate() {
-                            let o = blk * BLOCK + j;
-                            let at = ((o * inputs + c) * 3 + dz) * 9;
-                            *p = match weights.get(at..at + 9) {
-                                Some(g) if o < outputs => transformed(g, a, b),
-                                _ => 0.0,
-                            };
-                        }
-                    }
-                }
-            }
+        for (rot, rotation) in packed
+            .chunks_exact_mut(Winograd::packed_len(3 * inputs, outputs))
+            .enumerate()
+        {
+            pack_points(rotation, 3 * inputs, outputs, |o, r| {
+                let (slot, c) = (r / inputs, r % inputs);
+                let at = ((o * inputs + c) * 3 + (slot + 3 - rot) % 3) * 9;
+                weights.get(at..at + 9)
+            });
         }
         Ok(())
     }
@@ -229,17 +198,7 @@ impl<'a> Winograd3d<'a> {
     /// A convolution from `inputs` channels to `bias.len()` over `packed` (as
     /// [`Winograd3d::pack`] wrote it); all finite.
     pub fn new(packed: &'a [f32], bias: &'a [f32], inputs: usize) -> Result<Self, Error> {
-        if inputs == 0 || bias.is_empty() {
-            return Err(Error::Dimensions("winograd convolutions need channels"));
-        }
-        check_len(
-            "winograd3d packed weights",
-            packed.len(),
-            Self::packed_len(inputs, bias.len()),
-        )?;
-        if !packed.iter().chain(bias).all(|w| w.is_finite()) {
-            return Err(Error::NonFinite("winograd3d weights"));
-        }
+        check_weights(packed, bias, inputs, Self::packed_len(inputs, bias.len()))?;
         Ok(Winograd3d { packed, bias, inputs })
     }
 
@@ -274,49 +233,16 @@ impl<'a> Winograd3d<'a> {
         out: &mut [f32],
         scratch: &mut [f32],
     ) -> Result<(), Error> {
-        if levels.start > levels.end || levels.end > v.levels() {
-            return Err(Error::Dimensions("winograd3d output levels out of range"));
-        }
-        if v.channels() != self.inputs {
-            return Err(Error::Dimensions("winograd3d input channels differ from the volume's"));
-        }
-        if outputs.start > outputs.end || outputs.end > self.outputs() {
-            return Err(Error::Dimensions("winograd3d output channels out of range"));
-        }
-        if let Some(f) = filter {
-            check_len("filter", f.len(), v.levels() * v.cells())?;
-        }
-        check_len("winograd3d output", out.len(), outputs.len() * levels.len() * v.cells())?;
-        check_len("winograd3d scratch", scratch.len(), self.scratch_len(v))?;
-        if !outputs.is_empty() && !levels.is_empty() {
-            rows_any(Job3d {
-                conv: self,
-                v,
-                filter,
-                relu,
-                outputs,
-                levels,
-                out,
-                scratch,
-            });
+        let dims = (v.levels(), v.h(), v.w());
+        let shape = (self.inputs, self.outputs(), dims, self.scratch_len(v));
+        if let Some(job) = Job3d::checked(self, shape, v, filter, relu, (outputs, levels), out, scratch)? {
+            rows_any(job);
         }
         Ok(())
     }
 }
 
-/// One 3-D call's arguments, checked.
-struct Job3d<'c, 'a, 'v> {
-    conv: &'c Winograd3d<'a>,
-    v: &'c VolumeView<'v>,
-    filter: Option<&'c [f32]>,
-    relu: bool,
-    outputs: Range<usize>,
-    levels: Range<usize>,
-    out: &'c mut [f32],
-    scratch: &'c mut [f32],
-}
-
-impl Rows for Job3d<'_, '_, '_> {
+impl Rows for Job3d<'_, '_, Winograd3d<'_>> {
     /// For each chunk of 32 blocks: the levels' input transforms into a ring of three
     /// (`ring[(l′ + 1) mod 3][C][point][32]`, zeros for the padding levels −1 and `L`), and
     /// for each output level the products over its `3·C` pseudo-channels, then the output
@@ -402,6 +328,45 @@ impl Rows for Job3d<'_, '_, '_> {
     }
 }
 
+/// The checks of [`Winograd::new`] and [`Winograd3d::new`]: channels, `packed.len() == len`,
+/// every value finite.
+fn check_weights(packed: &[f32], bias: &[f32], inputs: usize, len: usize) -> Result<(), Error> {
+    if inputs == 0 || bias.is_empty() {
+        return Err(Error::Dimensions("winograd convolutions need channels"));
+    }
+    check_len("winograd packed weights", packed.len(), len)?;
+    if !packed.iter().chain(bias).all(|w| w.is_finite()) {
+        return Err(Error::NonFinite("winograd weights"));
+    }
+    Ok(())
+}
+
+/// Writes `U = G g Gᵀ` of every point into `packed` (36 matrices, each laid out as
+/// [`Conv2d::pack`] lays out a 1×1 convolution of `inputs` to `outputs` channels), `filter(o, c)`
+/// being the 3×3 filter from input (or pseudo-input) `c` to output `o`; zeros past `outputs`.
+fn pack_points<'w>(
+    packed: &mut [f32],
+    inputs: usize,
+    outputs: usize,
+    filter: impl Fn(usize, usize) -> Option<&'w [f32]>,
+) {
+    let per_point = Conv2d::packed_len(inputs, outputs, 1);
+    for (xi, point) in packed.chunks_exact_mut(per_point).enumerate() {
+        let (a, b) = (xi % 6, xi / 6); // point `xi`: row `xi % 6`, column `xi / 6`
+        for (blk, block) in point.chunks_exact_mut(BLOCK * inputs).enumerate() {
+            for (c, lanes) in block.chunks_exact_mut(BLOCK).enumerate() {
+                for (j, p) in lanes.iter_mut().enumerate() {
+                    let o = blk * BLOCK + j;
+                    *p = match filter(o, c) {
+                        Some(g) if o < outputs => transformed(g, a, b),
+                        _ => 0.0,
+                    };
+                }
+            }
+        }
+    }
+}
+
 /// `(G g Gᵀ)[a][b]` of one 3×3 filter `g`, in f64.
 fn transformed(g: &[f32], a: usize, b: usize) -> f32 {
     let mut sum = 0.0f64;
@@ -471,19 +436,7 @@ impl Work {
     }
 }
 
-/// One call's arguments, checked.
-struct Job<'c, 'a> {
-    conv: &'c Winograd<'a>,
-    x: &'c [f32],
-    dims: (usize, usize),
-    residual: Option<&'c [f32]>,
-    relu: bool,
-    outputs: Range<usize>,
-    out: &'c mut [f32],
-    scratch: &'c mut [f32],
-}
-
-impl Rows for Job<'_, '_> {
+impl Rows for Job<'_, Winograd<'_>> {
     /// Every row of 4×4 blocks, 32 blocks at a time: the input transform of each channel's
     /// patches into `V[C][point][32]`, the 36 products, then the output transform of each
     /// output channel.
