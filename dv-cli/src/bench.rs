@@ -117,6 +117,7 @@ fn child(a: &BenchArgs) -> Result<ExitCode> {
         "head_ms": stage(&|t| ms(t.head)),
         "pointwise_ms": stage(&|t| ms(t.pointwise)),
         "down_ms": stage(&|t| ms(t.down)),
+        "phases_ms": stage(&|t| ms(t.phases)),
         "frame_ms": stage(&|t| ms(t.total)),
         "peak_rss_mb": peak_rss_mb(),
     });

@@ -6,8 +6,8 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use dv_core::ddim::{EpsCoef, StepCoef};
 use dv_core::volume::{build, Features, Recipe};
 use dv_core::{
-    filter, regress, twohot, Conv2d, Conv3d, Grid, Head, Map, NoiseSource, Pcg32, Pixels, Pointwise, Schedule,
-    VolumeData, VolumeView, Winograd, Winograd3d,
+    filter, regress, twohot, Conv2d, Conv3d, Grid, Head, Map, NoiseSource, Pcg32, PhaseConv, Pixels, Pointwise,
+    Schedule, VolumeData, VolumeView, Winograd, Winograd3d,
 };
 use half::f16;
 use std::hint::black_box;
@@ -170,6 +170,21 @@ fn kernels(c: &mut Criterion) {
                 &mut wino_scratch,
             )
             .unwrap()
+        })
+    });
+
+    // `up1`'s phase conv at 1/8 resolution (its f32 input, 16 → 64 = 8 phases × 8 channels).
+    let (phase_w, phase_b) = (rand(64 * 16 * 8), rand(64));
+    let mut phase_packed = vec![0.0; PhaseConv::packed_len(16, 64)];
+    PhaseConv::pack(&phase_w, 16, 64, &mut phase_packed).unwrap();
+    let phase = PhaseConv::new(&phase_packed, &phase_b, 16).unwrap();
+    let mut phase_scratch = vec![0.0; phase.scratch_len(&eighth_view)];
+    let mut phases = vec![0.0; 64 * lo * ho * wo];
+    g.bench_function("phase_conv_c16_o64_eighth", |b| {
+        b.iter(|| {
+            phase
+                .run_levels(black_box(&eighth_view), (0..64, 0..lo), &mut phases, &mut phase_scratch)
+                .unwrap()
         })
     });
 

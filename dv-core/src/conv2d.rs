@@ -54,7 +54,21 @@ impl<'a> Conv2d<'a> {
     /// channels, each `[C][k][k][8]` (the eight weights one input tap meets adjacent), the last
     /// block zero-filled past `O`.
     pub fn pack(weights: &[f32], inputs: usize, outputs: usize, k: usize, packed: &mut [f32]) -> Result<(), Error> {
-        if !(k == 1 || k == 3) || inputs == 0 || outputs == 0 {
+        if !(k == 1 || k == 3) {
+            return Err(Error::Dimensions("conv2d kernels are 1×1 or 3×3, with channels"));
+        }
+        Self::pack_any(weights, inputs, outputs, k, packed)
+    }
+
+    /// [`Conv2d::pack`] for any kernel side (the crate's 2×2 phase convolutions use `k = 2`).
+    pub(crate) fn pack_any(
+        weights: &[f32],
+        inputs: usize,
+        outputs: usize,
+        k: usize,
+        packed: &mut [f32],
+    ) -> Result<(), Error> {
+        if k == 0 || inputs == 0 || outputs == 0 {
             return Err(Error::Dimensions("conv2d kernels are 1×1 or 3×3, with channels"));
         }
         let taps = inputs * k * k;
@@ -98,15 +112,15 @@ impl<'a> Conv2d<'a> {
         })
     }
 
-    /// A 1×1 convolution over `packed` (as [`Conv2d::pack`] writes it for `bias.len()` outputs)
-    /// whose caller has checked the lengths and values: [`crate::winograd`]'s per-point
-    /// products, made once per tile row.
-    pub(crate) fn pointwise_unchecked(packed: &'a [f32], bias: &'a [f32], inputs: usize) -> Self {
+    /// A stride-1 `k × k` convolution over `packed` (as [`Conv2d::pack_any`] writes it for
+    /// `bias.len()` outputs) whose caller has checked the lengths and values: [`crate::winograd`]'s
+    /// per-point products (`k = 1`, made once per chunk) and the phase convolutions (`k = 2`).
+    pub(crate) fn unchecked(packed: &'a [f32], bias: &'a [f32], inputs: usize, k: usize) -> Self {
         Conv2d {
             packed,
             bias,
             inputs,
-            k: 1,
+            k,
             stride: 1,
         }
     }
@@ -475,6 +489,7 @@ pub(crate) fn portable(t: Tile<'_>, acc: &mut [[f32; 16]; 4]) {
     match (t.k, t.stride) {
         (1, 1) => tile::<4, 16, 1, 1>(t, acc),
         (1, _) => tile::<4, 16, 1, 2>(t, acc),
+        (2, _) => tile::<4, 16, 2, 1>(t, acc),
         (_, 1) => tile::<4, 16, 3, 1>(t, acc),
         _ => tile::<4, 16, 3, 2>(t, acc),
     }
@@ -536,6 +551,7 @@ macro_rules! simd_tile {
             job.rows::<$co, { $lanes * $vecs }>(|t, out| match (t.k, t.stride) {
                 (1, 1) => $tile::<1, 1>(t, out),
                 (1, _) => $tile::<1, 2>(t, out),
+                (2, _) => $tile::<2, 1>(t, out),
                 (_, 1) => $tile::<3, 1>(t, out),
                 _ => $tile::<3, 2>(t, out),
             })

@@ -143,6 +143,136 @@ impl<'a> Conv3d<'a> {
     }
 }
 
+/// A 2×2×2 convolution (stride 1) of a volume zero-padded by one at the far end of each
+/// axis, the same size out: what a ×2 transposed 3-D convolution becomes as its eight parity
+/// phases (the aggregators' upsampling; `dv-tract` peels the last one, `up1`, off tract's
+/// plan, where it is a matrix product over a lazily packed im2col matrix and a padded copy).
+/// As [`Conv3d`], a 2-D convolution of `2·C` pseudo-channels (channel × depth tap) on
+/// [`crate::conv2d`]'s register tiles, here with 2×2 taps.
+#[derive(Debug, Clone, Copy)]
+pub struct PhaseConv<'a> {
+    conv: Conv2d<'a>,
+}
+
+impl<'a> PhaseConv<'a> {
+    /// f32s [`PhaseConv::pack`] writes for `outputs` channels of `inputs` channels.
+    pub const fn packed_len(inputs: usize, outputs: usize) -> usize {
+        Conv2d::packed_len(2 * inputs, outputs, 2)
+    }
+
+    /// Reorders `weights` (`[O][C][2][2][2]`, PyTorch's order) as [`Conv2d::pack`] does.
+    pub fn pack(weights: &[f32], inputs: usize, outputs: usize, packed: &mut [f32]) -> Result<(), Error> {
+        Conv2d::pack_any(weights, 2 * inputs, outputs, 2, packed)
+    }
+
+    /// A convolution from `inputs` channels to `bias.len()` over `packed` (as
+    /// [`PhaseConv::pack`] wrote it); all values finite.
+    pub fn new(packed: &'a [f32], bias: &'a [f32], inputs: usize) -> Result<Self, Error> {
+        if inputs == 0 || bias.is_empty() {
+            return Err(Error::Dimensions("phase convolutions need channels"));
+        }
+        check_len(
+            "phase conv packed weights",
+            packed.len(),
+            Self::packed_len(inputs, bias.len()),
+        )?;
+        if !packed.iter().chain(bias).all(|w| w.is_finite()) {
+            return Err(Error::NonFinite("phase conv weights"));
+        }
+        Ok(PhaseConv {
+            conv: Conv2d::unchecked(packed, bias, 2 * inputs, 2),
+        })
+    }
+
+    /// Input channels `C`.
+    pub fn inputs(&self) -> usize {
+        self.conv.inputs() / 2
+    }
+
+    /// Output channels `O`.
+    pub fn outputs(&self) -> usize {
+        self.conv.outputs()
+    }
+
+    /// f32s of scratch [`PhaseConv::run_levels`] needs for `v`: two rows of every
+    /// pseudo-channel.
+    pub fn scratch_len(&self, v: &VolumeView<'_>) -> usize {
+        v.channels() * 4 * padded(v.w(), 1)
+    }
+
+    /// Output channels `outputs` and levels `levels` of `out[o][z][y][x] = bias[o] +
+    /// Σ_{c,dz,dy,dx} weights[o][c][dz][dy][dx] · v[c][z+dz][y+dy][x+dx]` (zeros past the
+    /// volume's end), summed in order of channel, depth, row and column tap with fused
+    /// multiply-adds; `out` holds `[outputs][levels][h][w]`. Every split of channels or
+    /// levels, and every target, gives the same bits.
+    pub fn run_levels(
+        &self,
+        v: &VolumeView<'_>,
+        (outputs, levels): (Range<usize>, Range<usize>),
+        out: &mut [f32],
+        scratch: &mut [f32],
+    ) -> Result<(), Error> {
+        let shape = (
+            self.inputs(),
+            self.outputs(),
+            (v.levels(), v.h(), v.w()),
+            self.scratch_len(v),
+        );
+        if let Some(job) = Job::checked(self, shape, v, None, false, (outputs, levels), out, scratch)? {
+            rows_any(job);
+        }
+        Ok(())
+    }
+}
+
+impl Rows for Job<'_, '_, PhaseConv<'_>> {
+    /// One output row at a time: its two input rows of every pseudo-channel (the row below
+    /// the last one and the level past the last are zeros), then the tiles.
+    #[inline(always)]
+    fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>, &mut [[f32; XT]; CO])) {
+        let Job {
+            conv,
+            v,
+            outputs,
+            levels: out_levels,
+            out,
+            scratch,
+            ..
+        } = self;
+        let (levels, h, w) = (v.levels(), v.h(), v.w());
+        let cells = h * w;
+        let out_volume = out_levels.len() * cells;
+        let len = padded(w, 1);
+        for ol in out_levels.clone() {
+            for oy in 0..h {
+                // Row `(2·c + dz)·2 + dy` of the scratch: channel c, level ol + dz, row oy + dy.
+                for (r, row) in scratch.chunks_exact_mut(len).take(4 * v.channels()).enumerate() {
+                    let (c, dz, dy) = (r / 4, r / 2 % 2, r % 2);
+                    let (l, y) = (ol + dz, oy + dy);
+                    if l < levels && y < h {
+                        v.row_f32(c, l * cells + y * w, None, &mut row[..w]);
+                        row[w..].fill(0.0);
+                    } else {
+                        row.fill(0.0);
+                    }
+                }
+                let at = (ol - out_levels.start) * cells + oy * w;
+                sweep(
+                    &conv.conv,
+                    (scratch, len, [0, 1, 2]),
+                    &outputs,
+                    w,
+                    &tile,
+                    true,
+                    |oc, x0, sums, cols| {
+                        out[(oc - outputs.start) * out_volume + at + x0..][..cols].copy_from_slice(&sums[..cols]);
+                    },
+                );
+            }
+        }
+    }
+}
+
 /// One scratch row's f32s for input rows `w` wide: padded by one column each side at stride 1
 /// (as [`Conv2d`]'s), two halves of the output's width at stride 2.
 fn row_len(stride: usize, w: usize) -> usize {
@@ -370,6 +500,66 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn phase_convs_match_the_definition_in_every_split() {
+        for (c, o, l, h, w) in [(4, 9, 3, 5, 37), (16, 8, 2, 3, 70), (1, 1, 1, 1, 1), (3, 5, 4, 2, 33)] {
+            let wts = lcg(31, o * c * 8);
+            let bias = lcg(32, o);
+            let x = lcg(33, c * l * h * w);
+            let v = VolumeView::new(VolumeData::F32(&x), c, l, h, w).unwrap();
+            let mut packed = vec![0.0; PhaseConv::packed_len(c, o)];
+            PhaseConv::pack(&wts, c, o, &mut packed).unwrap();
+            let conv = PhaseConv::new(&packed, &bias, c).unwrap();
+            let mut scratch = vec![0.0; conv.scratch_len(&v)];
+            let per = l * h * w;
+            let mut got = vec![f32::NAN; o * per];
+            conv.run_levels(&v, (0..o, 0..l), &mut got, &mut scratch).unwrap();
+            for oc in 0..o {
+                for z in 0..l {
+                    for y in 0..h {
+                        for q in 0..w {
+                            let mut want = f64::from(bias[oc]);
+                            for (ch, t) in (0..c).flat_map(|ch| (0..8).map(move |t| (ch, t))) {
+                                let (zz, yy, xx) = (z + t / 4, y + t / 2 % 2, q + t % 2);
+                                if zz < l && yy < h && xx < w {
+                                    let wt = f64::from(wts[(oc * c + ch) * 8 + t]);
+                                    want += wt * f64::from(x[((ch * l + zz) * h + yy) * w + xx]);
+                                }
+                            }
+                            let g = f64::from(got[((oc * l + z) * h + y) * w + q]);
+                            assert!(
+                                (g - want).abs() <= 1e-6 * (8 * c) as f64,
+                                "{c} {o} at {oc} {z} {y} {q}: {g} vs {want}"
+                            );
+                        }
+                    }
+                }
+            }
+            // Bands of channels and of levels, and the portable tiles: the same bits.
+            let mut part = vec![0.0; (o - o / 2) * per];
+            conv.run_levels(&v, (o / 2..o, 0..l), &mut part, &mut scratch).unwrap();
+            assert_eq!(part, got[o / 2 * per..]);
+            let mut lv = vec![0.0; o * h * w];
+            conv.run_levels(&v, (0..o, l - 1..l), &mut lv, &mut scratch).unwrap();
+            for oc in 0..o {
+                assert_eq!(lv[oc * h * w..][..h * w], got[(oc * l + l - 1) * h * w..][..h * w]);
+            }
+            let mut reference = vec![0.0; o * per];
+            Job {
+                conv: &conv,
+                v: &v,
+                filter: None,
+                relu: false,
+                outputs: 0..o,
+                levels: 0..l,
+                out: &mut reference,
+                scratch: &mut scratch,
+            }
+            .rows::<4, 16>(crate::conv2d::portable);
+            assert!(reference.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()));
         }
     }
 

@@ -74,7 +74,7 @@ pub mod workspace;
 
 pub use config::{Config, EpsFrom, Preset, Start};
 pub use conv2d::Conv2d;
-pub use conv3d::Conv3d;
+pub use conv3d::{Conv3d, PhaseConv};
 pub use error::{Error, SampleError};
 pub use filter::TimeBias;
 pub use grid::{Grid, Map, Pixels, DOWNSAMPLE};

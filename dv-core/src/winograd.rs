@@ -572,7 +572,7 @@ fn multiply<const CO: usize, const XT: usize>(
         let u = &packed[point * per_point..][..per_point];
         let products = &mut m[point * band * CHUNK..][..band * CHUNK];
         sweep(
-            &Conv2d::pointwise_unchecked(u, bias, inputs),
+            &Conv2d::unchecked(u, bias, inputs, 1),
             (&v[point * CHUNK..], POINTS * CHUNK, [0; 3]),
             outputs,
             n,

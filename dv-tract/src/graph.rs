@@ -517,8 +517,139 @@ fn drop_unused_inputs(model: &mut TypedModel, feeds: &mut Vec<Feed>) -> TractRes
 pub(crate) struct PeeledTail {
     /// The skip convolution, computed row by row inside the top.
     pub(crate) skip: PeeledInput,
-    /// The plan's output (the phases), `[1, 8·C, L/2, h/2, w/2]`.
+    /// The phases, `[1, 8·C, L/2, h/2, w/2]`: the plan's output, or that of `phase_convs`.
     pub(crate) phases: Vec<usize>,
+    /// The convolutions before the phases, when they were peeled too (the plan then ends at
+    /// their input).
+    pub(crate) phase_convs: Option<PeeledPhases>,
+}
+
+/// The last two convolutions before a peeled top, taken out of the plan: a stride-1 3×3×3
+/// convolution and its ReLU (the reference aggregators' `mid3`, by `dv_core::Winograd3d`) and
+/// the 2×2×2 phase convolution of its output zero-padded at the far ends (`up1`'s, by
+/// `dv_core::PhaseConv`). In tract both were matrix products over lazily packed im2col
+/// matrices, the packing as long as the products, with fresh outputs (up to 29.5 MB) each run.
+#[derive(Debug, Clone)]
+pub(crate) struct PeeledPhases {
+    /// The 3×3×3 convolution (`Winograd3d` weights) and its ReLU.
+    pub(crate) mid: Stage,
+    /// The phase convolution's weights packed for `dv_core::PhaseConv`.
+    pub(crate) weights: Vec<f32>,
+    /// `[8·C]`.
+    pub(crate) bias: Vec<f32>,
+    /// The plan's output (the 3×3×3 convolution's input), `[1, C′, L/2, h/2, w/2]`.
+    pub(crate) input: Vec<usize>,
+}
+
+impl PeeledPhases {
+    /// The phase convolution's `dv-core` view.
+    pub(crate) fn phase_conv(&self) -> std::result::Result<dv_core::PhaseConv<'_>, dv_core::Error> {
+        dv_core::PhaseConv::new(&self.weights, &self.bias, self.mid.bias.len())
+    }
+
+    /// Ends the plan at the input of `phases`' convolutions when `phases` is a 2×2×2
+    /// convolution (stride, dilation and groups 1, constant weights and bias) of
+    /// `pad(relu(conv(x)))`, the pad one zero at the far end of each of the three axes (an
+    /// explicit `Pad`, or the convolution's own padding in decluttered NNEF graphs), `conv` a
+    /// stride-1 3×3×3 one with zero padding 1, and each value between them used only by the
+    /// next.
+    fn peel(model: &mut TypedModel, phases: OutletId) -> Option<PeeledPhases> {
+        use tract_nnef::tract_core::ops::array::{Pad, PadMode};
+        use tract_nnef::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec};
+        use tract_nnef::tract_core::ops::nn::DataFormat;
+        let node = model.node(before_casts(model, phases).node);
+        let conv = node.op_as::<Conv>()?;
+        let spec = &conv.pool_spec;
+        let ones = |v: &Option<TVec<usize>>| v.as_ref().is_none_or(|v| v.iter().all(|&d| d == 1));
+        let plain = spec.data_format == DataFormat::NCHW
+            && spec.kernel_shape[..] == [2, 2, 2]
+            && ones(&spec.strides)
+            && ones(&spec.dilations)
+            && conv.group == 1
+            && conv.q_params.is_none()
+            && conv.kernel_fmt == KernelFormat::OIHW
+            && node.inputs.len() == 3;
+        if !plain {
+            return None;
+        }
+        let far = [(0, 0), (0, 0), (0, 1), (0, 1), (0, 1)];
+        let data = match &spec.padding {
+            PaddingSpec::Explicit(b, a) if b.iter().all(|&p| p == 0) && a.iter().all(|&p| p == 1) => node.inputs[0],
+            PaddingSpec::Explicit(b, a) if b.iter().chain(a.iter()).all(|&p| p == 0) => {
+                let pad = model.node(before_casts(model, node.inputs[0]).node);
+                let op = pad.op_as::<Pad>()?;
+                let zero =
+                    matches!(&op.mode, PadMode::Constant(v) if v.cast_to_scalar::<f32>().is_ok_and(|v| v == 0.0));
+                if op.pads[..] != far || !zero {
+                    return None;
+                }
+                *pad.inputs.first()?
+            }
+            _ => return None,
+        };
+        let mid_out = relu_of(model, data)?;
+        let mid_node = model.node(mid_out.node);
+        let mid = plain_conv(mid_node, 3, 3, 1, 1)?;
+        let (om, cm) = (mid.pool_spec.output_channels, mid.pool_spec.input_channels);
+        let (o, c) = (spec.output_channels, spec.input_channels);
+        let input = mid_node.inputs[0];
+        let (Some(mw), Some(mb), Some(w), Some(b), Some(dims), Some(mid_dims), Some(out_dims)) = (
+            const_f32(model, mid_node.inputs[1]),
+            const_f32(model, mid_node.inputs[2]),
+            const_f32(model, node.inputs[1]),
+            const_f32(model, node.inputs[2]),
+            f32_shape(model, input),
+            f32_shape(model, mid_out),
+            f32_shape(model, phases),
+        ) else {
+            return None;
+        };
+        let same = |d: &[usize], ch: usize| d.len() == 5 && d[..2] == [1, ch] && d[2..] == dims[2..];
+        if om != c
+            || mw.len() != om * cm * 27
+            || mb.len() != om
+            || w.len() != o * c * 8
+            || b.len() != o
+            || !same(&dims, cm)
+            || !same(&mid_dims, om)
+            || !same(&out_dims, o)
+        {
+            return None;
+        }
+        // Each value from the 3×3×3 convolution to the phases feeds only the next.
+        let mut at = mid_out;
+        for _ in 0..8 {
+            let [next] = model.outlet_successors(at) else {
+                return None;
+            };
+            if next.node == node.id {
+                break;
+            }
+            at = OutletId::new(next.node, 0);
+        }
+        if model.outlet_successors(at).first().map(|n| n.node) != Some(node.id) {
+            return None;
+        }
+        let mut mid_packed = vec![0.0; dv_core::Winograd3d::packed_len(cm, om)];
+        dv_core::Winograd3d::pack(&mw, cm, om, &mut mid_packed).ok()?;
+        let mut packed = vec![0.0; dv_core::PhaseConv::packed_len(c, o)];
+        dv_core::PhaseConv::pack(&w, c, o, &mut packed).ok()?;
+        let peeled = PeeledPhases {
+            mid: Stage {
+                weights: mid_packed,
+                bias: mb,
+                inputs: cm,
+                relu: true,
+            },
+            weights: packed,
+            bias: b,
+            input: dims,
+        };
+        peeled.mid.conv().ok()?;
+        peeled.phase_conv().ok()?;
+        model.outputs = vec![input];
+        Some(peeled)
+    }
 }
 
 impl PeeledTail {
@@ -576,7 +707,12 @@ impl PeeledTail {
             return None;
         }
         model.outputs = vec![phases];
-        Some(PeeledTail { skip, phases: dims })
+        let phase_convs = PeeledPhases::peel(model, phases);
+        Some(PeeledTail {
+            skip,
+            phases: dims,
+            phase_convs,
+        })
     }
 }
 
@@ -1559,7 +1695,7 @@ mod tests {
     }
 
     #[test]
-    fn peeled_plans_take_no_volume_and_end_at_the_phases_onnx_and_nnef() {
+    fn peeled_plans_take_no_volume_and_end_before_the_phase_convs_onnx_and_nnef() {
         for dir in ["bundle", "bundle-nnef"] {
             for (p, filtered) in planned(dir, true).into_iter().zip([false, true]) {
                 // Only the strided convs' outputs feed the plan; the skip conv runs in the top.
@@ -1591,9 +1727,16 @@ mod tests {
                 let tail = p.tail.as_ref().expect("top peeled");
                 assert_eq!((tail.skip.layer, tail.skip.filtered), (FirstLayer::Pointwise, filtered));
                 assert_eq!(tail.phases, [1, 64, 24, 16, 40], "{dir}");
+                // `mid3` and `up1`'s phase conv come off too: the plan ends at their input
+                // (`up2`'s `relu(add)`), in ONNX (an explicit pad) and NNEF (the conv's own).
+                let pc = tail.phase_convs.as_ref().expect("phase convs peeled");
+                assert_eq!(
+                    (pc.input.as_slice(), pc.mid.bias.len(), pc.bias.len()),
+                    (&[1, 16, 24, 16, 40][..], 16, 64)
+                );
                 assert_eq!(
                     p.plan.model().output_fact(0).unwrap().shape.as_concrete(),
-                    Some(&tail.phases[..])
+                    Some(&pc.input[..])
                 );
                 assert!(p.head.is_some());
             }

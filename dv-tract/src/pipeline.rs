@@ -5,7 +5,7 @@
 use crate::bundle::{Bundle, LEVELS};
 use crate::error::{Error, Result};
 use crate::graph::{
-    self, int8_file, Feed, FirstLayer, Graph, PeeledConvs, PeeledInput, Plan, Planned, Precision, Value,
+    self, int8_file, Feed, FirstLayer, Graph, PeeledConvs, PeeledInput, PeeledPhases, Plan, Planned, Precision, Value,
 };
 use dv_core::config::Config;
 use dv_core::volume::{build_channels, Features, VolumeData, VolumeView};
@@ -112,6 +112,10 @@ pub struct Timings {
     /// All aggregator first strided convolutions, and the stride-1 ones peeled with them, run
     /// in `dv_core::conv3d` (part of `base` and `passes`).
     pub down: Duration,
+    /// All aggregator phase convolutions and the 3×3×3 ones before them, run in
+    /// `dv_core::PhaseConv` and `dv_core::Winograd3d` (part of `base` and `passes`; not in
+    /// `head`).
+    pub phases: Duration,
     /// The whole sampler (graph runs included).
     pub sampler: Duration,
     /// The whole frame.
@@ -209,6 +213,10 @@ struct Graphs<'p> {
     passes: Vec<Duration>,
     regress_time: Duration,
     head_time: Duration,
+    /// Time in the peeled phase convolutions (and the 3×3×3 one before them).
+    phases_time: Duration,
+    /// Their outputs, reused by every pass of the frame.
+    phase_buffers: [Vec<f32>; 2],
     pointwise_time: Duration,
     down_time: Duration,
 }
@@ -322,44 +330,98 @@ impl Graphs<'_> {
         F: Fn(std::ops::Range<usize>, &mut [f32], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
     {
         let bad = |e| Error::Input(format!("a peeled layer's output: {e}"));
-        let &[_, o, lo, ho, wo] = shape else {
-            return Err(dv_core::Error::Dimensions("a peeled 3-D layer's output is 5-D").into());
-        };
-        let plane = ho * wo;
         let mut t = Tensor::zero::<f32>(shape).map_err(bad)?;
         {
             let mut view = t.try_as_plain_ram_mut().map_err(bad)?;
             let out = view.as_slice_mut::<f32>().map_err(bad)?;
-            let bands = self.threads.clamp(1, lo.max(1));
-            if bands == 1 {
-                f(0..lo, out, &mut vec![0.0; scratch])?;
-            } else {
-                let per = lo.div_ceil(bands);
-                let ranges: Vec<_> = (0..lo).step_by(per).map(|l| l..(l + per).min(lo)).collect();
-                let parts = std::thread::scope(|s| {
-                    let f = &f;
-                    let jobs: Vec<_> = ranges
-                        .iter()
-                        .map(|r| {
-                            let r = r.clone();
-                            s.spawn(move || {
-                                let mut part = vec![0.0f32; o * r.len() * plane];
-                                f(r, &mut part, &mut vec![0.0; scratch]).map(|()| part)
-                            })
-                        })
-                        .collect();
-                    join_bands(jobs)
-                })?;
-                // Each band holds `[O][its levels][h'][w']`: lay its channels back in place.
-                for (r, part) in ranges.iter().zip(&parts) {
-                    let n = r.len() * plane;
-                    for (oc, src) in part.chunks_exact(n).enumerate() {
-                        out[(oc * lo + r.start) * plane..][..n].copy_from_slice(src);
-                    }
-                }
-            }
+            self.level_bands_into(shape, scratch, out, f)?;
         }
         Ok(t)
+    }
+
+    /// [`Graphs::level_bands`] into `out` (`shape`'s length; every value is written).
+    fn level_bands_into<F>(&self, shape: &[usize], scratch: usize, out: &mut [f32], f: F) -> Result<()>
+    where
+        F: Fn(std::ops::Range<usize>, &mut [f32], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
+    {
+        let &[_, o, lo, ho, wo] = shape else {
+            return Err(dv_core::Error::Dimensions("a peeled 3-D layer's output is 5-D").into());
+        };
+        let plane = ho * wo;
+        let bands = self.threads.clamp(1, lo.max(1));
+        if bands == 1 {
+            return Ok(f(0..lo, out, &mut vec![0.0; scratch])?);
+        }
+        let per = lo.div_ceil(bands);
+        let ranges: Vec<_> = (0..lo).step_by(per).map(|l| l..(l + per).min(lo)).collect();
+        let parts = std::thread::scope(|s| {
+            let f = &f;
+            let jobs: Vec<_> = ranges
+                .iter()
+                .map(|r| {
+                    let r = r.clone();
+                    s.spawn(move || {
+                        let mut part = vec![0.0f32; o * r.len() * plane];
+                        f(r, &mut part, &mut vec![0.0; scratch]).map(|()| part)
+                    })
+                })
+                .collect();
+            join_bands(jobs)
+        })?;
+        // Each band holds `[O][its levels][h'][w']`: lay its channels back in place.
+        for (r, part) in ranges.iter().zip(&parts) {
+            let n = r.len() * plane;
+            for (oc, src) in part.chunks_exact(n).enumerate() {
+                out[(oc * lo + r.start) * plane..][..n].copy_from_slice(src);
+            }
+        }
+        Ok(())
+    }
+
+    /// The phases (`[1, 8·C, L/2, h/2, w/2]` `shape`) from the plan's output `x` through the
+    /// peeled 3×3×3 convolution and ReLU and the phase convolution, each in bands of output
+    /// channels (one per thread), into `phase_buffers[1]`.
+    fn phases(&mut self, file: &str, p: &PeeledPhases, x: TValue, shape: &[usize]) -> Result<()> {
+        let &[_, c, l, h, w] = &p.input[..] else {
+            return Err(dv_core::Error::Dimensions("a peeled 3-D layer's input is 5-D").into());
+        };
+        let mid = p.mid.conv()?;
+        let mid_shape = [1, mid.outputs(), l, h, w];
+        // Reused from pass to pass, never cleared (every value is written): fresh 29.5 MB
+        // outputs cost a page fault per 4 kB and a zeroing each pass.
+        let [y, phases] = std::mem::take(&mut self.phase_buffers);
+        let mut y = reuse(y, mid_shape.iter().product(), false);
+        let mut phases = reuse(phases, shape.iter().product(), false);
+        // Both in bands of output channels, written in place: bands of levels need buffers
+        // of their own (7.4 and 29.5 MB at 640×480, on top of the frame's peak); a channel
+        // band re-reads the whole f32 input (and, in `Winograd3d`, transforms it again).
+        let mut done = graph::output_f32(file, &x, &p.input).and_then(|x| {
+            let x = VolumeView::new(VolumeData::F32(x), c, l, h, w)?;
+            let per_output = y.len() / mid.outputs().max(1);
+            Ok(in_bands(
+                self.threads,
+                &mut y,
+                per_output,
+                mid.scratch_len(&x),
+                |ch, out, sc| mid.run_levels(&x, None, true, (ch, 0..l), out, sc),
+            )?)
+        });
+        drop(x); // the plan's output, not needed past here
+        if done.is_ok() {
+            let k = p.phase_conv()?;
+            let y = VolumeView::new(VolumeData::F32(&y), mid.outputs(), l, h, w)?;
+            let per_output = phases.len() / k.outputs().max(1);
+            done = in_bands(
+                self.threads,
+                &mut phases,
+                per_output,
+                k.scratch_len(&y),
+                |ch, out, sc| k.run_levels(&y, (ch, 0..l), out, sc),
+            )
+            .map_err(Error::from);
+        }
+        self.phase_buffers = [y, phases];
+        done
     }
 
     /// The cost from a graph's output: the output itself, or the features its peeled head
@@ -381,6 +443,7 @@ impl Graphs<'_> {
             return Ok(());
         };
         let t0 = Instant::now();
+        let mut phases_time = Duration::ZERO;
         let head = head.head()?;
         let plane = rows * cols;
         let dims = (LEVELS, rows, cols);
@@ -392,7 +455,20 @@ impl Graphs<'_> {
                 })
             }
             Some(tail) => {
-                let phases = graph::output_f32(file, &out[0], &tail.phases)?;
+                let phases = match &tail.phase_convs {
+                    None => graph::output_f32(file, &out[0], &tail.phases)?,
+                    Some(p) => {
+                        let t1 = Instant::now();
+                        let x = out
+                            .into_iter()
+                            .next()
+                            .ok_or_else(|| Error::Input(format!("{file}: no output")))?;
+                        self.phases(file, p, x, &tail.phases)?;
+                        phases_time = t1.elapsed();
+                        self.phases_time += phases_time;
+                        &self.phase_buffers[1]
+                    }
+                };
                 let top = dv_core::UpsampleHead::new(tail.skip.pointwise()?, head)?;
                 let (v, w) = vw;
                 let filter = if tail.skip.filtered { w } else { None };
@@ -402,7 +478,7 @@ impl Graphs<'_> {
                 })
             }
         };
-        self.head_time += t0.elapsed();
+        self.head_time += t0.elapsed() - phases_time;
         Ok(r?)
     }
 }
@@ -964,6 +1040,8 @@ impl Pipeline {
             passes: Vec::new(),
             regress_time: Duration::ZERO,
             head_time: Duration::ZERO,
+            phases_time: Duration::ZERO,
+            phase_buffers: Default::default(),
             pointwise_time: Duration::ZERO,
             down_time: Duration::ZERO,
         }
@@ -1037,6 +1115,7 @@ impl Pipeline {
         timings.head = graphs.head_time;
         timings.pointwise = graphs.pointwise_time;
         timings.down = graphs.down_time;
+        timings.phases = graphs.phases_time;
         timings.sampler = t0.elapsed();
         let (disparity, uncertainty) = (f.crop(&d), f.crop(&u));
         let (width, height) = f.crop;
@@ -1111,6 +1190,7 @@ impl Pipeline {
         timings.head = graphs.head_time;
         timings.pointwise = graphs.pointwise_time;
         timings.down = graphs.down_time;
+        timings.phases = graphs.phases_time;
         let out = Output {
             width: f.crop.0,
             height: f.crop.1,
