@@ -215,7 +215,7 @@ struct Graphs<'p> {
     head_time: Duration,
     /// Time in the peeled phase convolutions (and the 3×3×3 one before them).
     phases_time: Duration,
-    /// Their outputs, reused by every pass of the frame.
+    /// The 3×3×3 conv's output (during a pass) and the phases (reused by every pass).
     phase_buffers: [Vec<f32>; 2],
     pointwise_time: Duration,
     down_time: Duration,
@@ -387,8 +387,8 @@ impl Graphs<'_> {
         };
         let mid = p.mid.conv()?;
         let mid_shape = [1, mid.outputs(), l, h, w];
-        // Reused from pass to pass, never cleared (every value is written): fresh 29.5 MB
-        // outputs cost a page fault per 4 kB and a zeroing each pass.
+        // The phases are reused from pass to pass, never cleared (every value is written): a
+        // fresh 29.5 MB output cost a page fault per 4 kB and a zeroing each pass.
         let [y, phases] = std::mem::take(&mut self.phase_buffers);
         let mut y = reuse(y, mid_shape.iter().product(), false);
         let mut phases = reuse(phases, shape.iter().product(), false);
@@ -420,7 +420,11 @@ impl Graphs<'_> {
             )
             .map_err(Error::from);
         }
-        self.phase_buffers = [y, phases];
+        // Only the phases stay for the next pass: the 3×3×3 conv's output is freed, so it
+        // does not add to the frame's memory peak outside this call (two threads went over
+        // 150 MB with it kept).
+        drop(y);
+        self.phase_buffers = [Vec::new(), phases];
         done
     }
 
