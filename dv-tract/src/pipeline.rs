@@ -310,15 +310,10 @@ impl Graphs<'_> {
     where
         F: Fn(std::ops::Range<usize>, &mut [f32], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
     {
-        let bad = |e| Error::Input(format!("a peeled layer's output: {e}"));
-        let mut t = Tensor::zero::<f32>(shape).map_err(bad)?;
-        {
-            let mut view = t.try_as_plain_ram_mut().map_err(bad)?;
-            let out = view.as_slice_mut::<f32>().map_err(bad)?;
+        tensor_of(shape, |out| {
             let per_output = out.len() / shape.get(1).copied().unwrap_or(1).max(1);
-            in_bands(self.threads, out, per_output, scratch, f)?;
-        }
-        Ok(t)
+            Ok(in_bands(self.threads, out, per_output, scratch, f)?)
+        })
     }
 
     /// A peeled 3-D convolution's output of `shape` (`[1, O, L', h', w']`) computed by `f` in
@@ -329,14 +324,7 @@ impl Graphs<'_> {
     where
         F: Fn(std::ops::Range<usize>, &mut [f32], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
     {
-        let bad = |e| Error::Input(format!("a peeled layer's output: {e}"));
-        let mut t = Tensor::zero::<f32>(shape).map_err(bad)?;
-        {
-            let mut view = t.try_as_plain_ram_mut().map_err(bad)?;
-            let out = view.as_slice_mut::<f32>().map_err(bad)?;
-            self.level_bands_into(shape, scratch, out, f)?;
-        }
-        Ok(t)
+        tensor_of(shape, |out| self.level_bands_into(shape, scratch, out, f))
     }
 
     /// [`Graphs::level_bands`] into `out` (`shape`'s length; every value is written).
@@ -759,6 +747,17 @@ fn run_steps(
         }
     }
     Ok(values)
+}
+
+/// A peeled layer's output: an f32 tensor of `shape` filled by `fill`.
+fn tensor_of(shape: &[usize], fill: impl FnOnce(&mut [f32]) -> Result<()>) -> Result<Tensor> {
+    let bad = |e| Error::Input(format!("a peeled layer's output: {e}"));
+    let mut t = Tensor::zero::<f32>(shape).map_err(bad)?;
+    {
+        let mut view = t.try_as_plain_ram_mut().map_err(bad)?;
+        fill(view.as_slice_mut::<f32>().map_err(bad)?)?;
+    }
+    Ok(t)
 }
 
 /// Waits for every band of a `dv-core` kernel split across threads and returns their results
