@@ -215,8 +215,8 @@ struct Graphs<'p> {
     head_time: Duration,
     /// Time in the peeled phase convolutions (and the 3×3×3 one before them).
     phases_time: Duration,
-    /// The 3×3×3 conv's output (during a pass) and the phases (reused by every pass).
-    phase_buffers: [Vec<f32>; 2],
+    /// The phases, reused by every pass of the frame.
+    phases: Vec<f32>,
     pointwise_time: Duration,
     down_time: Duration,
 }
@@ -368,7 +368,7 @@ impl Graphs<'_> {
 
     /// The phases (`[1, 8·C, L/2, h/2, w/2]` `shape`) from the plan's output `x` through the
     /// peeled 3×3×3 convolution and ReLU and the phase convolution, each in bands of output
-    /// channels (one per thread), into `phase_buffers[1]`.
+    /// channels (one per thread), into `self.phases`.
     fn phases(&mut self, file: &str, p: &PeeledPhases, x: TValue, shape: &[usize]) -> Result<()> {
         let &[_, c, l, h, w] = &p.input[..] else {
             return Err(dv_core::Error::Dimensions("a peeled 3-D layer's input is 5-D").into());
@@ -377,9 +377,8 @@ impl Graphs<'_> {
         let mid_shape = [1, mid.outputs(), l, h, w];
         // The phases are reused from pass to pass, never cleared (every value is written): a
         // fresh 29.5 MB output cost a page fault per 4 kB and a zeroing each pass.
-        let [y, phases] = std::mem::take(&mut self.phase_buffers);
-        let mut y = reuse(y, mid_shape.iter().product(), false);
-        let mut phases = reuse(phases, shape.iter().product(), false);
+        let mut phases = reuse(std::mem::take(&mut self.phases), shape.iter().product(), false);
+        let mut y = vec![0.0f32; mid_shape.iter().product()];
         // Both in bands of output channels, written in place: bands of levels need buffers
         // of their own (7.4 and 29.5 MB at 640×480, on top of the frame's peak); a channel
         // band re-reads the whole f32 input (and, in `Winograd3d`, transforms it again).
@@ -408,11 +407,10 @@ impl Graphs<'_> {
             )
             .map_err(Error::from);
         }
-        // Only the phases stay for the next pass: the 3×3×3 conv's output is freed, so it
-        // does not add to the frame's memory peak outside this call (two threads went over
-        // 150 MB with it kept).
-        drop(y);
-        self.phase_buffers = [Vec::new(), phases];
+        // Only the phases stay for the next pass: the 3×3×3 conv's output (`y`) is freed
+        // here, so it does not add to the frame's memory peak outside this call (two threads
+        // went over 150 MB with it kept).
+        self.phases = phases;
         done
     }
 
@@ -458,7 +456,7 @@ impl Graphs<'_> {
                         self.phases(file, p, x, &tail.phases)?;
                         phases_time = t1.elapsed();
                         self.phases_time += phases_time;
-                        &self.phase_buffers[1]
+                        &self.phases
                     }
                 };
                 let top = dv_core::UpsampleHead::new(tail.skip.pointwise()?, head)?;
@@ -1044,7 +1042,7 @@ impl Pipeline {
             regress_time: Duration::ZERO,
             head_time: Duration::ZERO,
             phases_time: Duration::ZERO,
-            phase_buffers: Default::default(),
+            phases: Vec::new(),
             pointwise_time: Duration::ZERO,
             down_time: Duration::ZERO,
         }
