@@ -179,6 +179,9 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
             if a.model.keep_heap {
                 cmd.arg("--keep-heap");
             }
+            if a.model.small_pages {
+                cmd.arg("--small-pages");
+            }
             if let Some(m) = &a.model.model {
                 cmd.arg("--model").arg(m);
             }

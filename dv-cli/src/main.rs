@@ -22,6 +22,11 @@ pub(crate) fn retain(bytes: usize) {
     GLOBAL.set_budget(bytes);
 }
 
+/// Turns the allocator's huge pages for fresh large blocks on or off.
+pub(crate) fn huge_pages(on: bool) {
+    GLOBAL.set_huge_pages(on);
+}
+
 // The static x86_64 build: musl's malloc is slow for tract's per-op buffers (see Cargo.toml).
 #[cfg(all(target_env = "musl", target_arch = "x86_64"))]
 #[global_allocator]

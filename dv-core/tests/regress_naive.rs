@@ -213,3 +213,43 @@ fn centres_are_the_full_maps_pixels() {
         assert_eq!(c.full(y), 4 * i + 1 + a);
     }
 }
+
+/// The worst error over a fixed family of the hard cases above (random floors of every scale,
+/// bimodal costs with the modes at every distance, sharp peaks), printed with `--nocapture` so
+/// a change to the regression shows its margin, not only pass or fail. Each family must stay
+/// within half the contract's 1e-4 px.
+#[test]
+fn worst_error_has_margin() {
+    let (h, w) = (2, 3);
+    let mut worst = [0.0f64; 4]; // random d, random u, bimodal d, bimodal u
+    let mut measure = |cost: &[f32], slot: usize| {
+        let grid = Grid::new(h, w).unwrap();
+        let (mut d, mut u) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
+        regress::regress::<L>(cost, grid, &mut d, &mut u).unwrap();
+        let (nd, nu) = naive(cost, h, w);
+        for p in 0..d.len() {
+            worst[slot] = worst[slot].max((d[p] as f64 - nd[p]).abs());
+            worst[slot + 1] = worst[slot + 1].max((u[p] as f64 - nu[p]).abs());
+        }
+    };
+    for seed in 0..64u64 {
+        let mut rng = dv_core::Pcg32::new(seed);
+        let scale = [0.1f32, 1.0, 8.0, 60.0][seed as usize % 4];
+        let cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
+        measure(&cost, 0);
+        let (a, b) = (seed as usize % 12, 30 + seed as usize % 18);
+        let scale = [1.0f32, 30.0, 120.0, 250.0][(seed / 4) as usize % 4];
+        let gap = 0.3 * (2.0 * rng.uniform() - 1.0);
+        let mut cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
+        for c in 0..h * w {
+            cost[a * h * w + c] = scale + 1.0;
+            cost[b * h * w + c] = scale + 1.0 + gap;
+        }
+        measure(&cost, 2);
+    }
+    println!(
+        "worst |error| px: random d {:.2e} u {:.2e}; bimodal d {:.2e} u {:.2e}",
+        worst[0], worst[1], worst[2], worst[3]
+    );
+    assert!(worst.iter().all(|&e| e < 5e-5), "{worst:?}");
+}

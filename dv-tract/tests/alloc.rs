@@ -124,3 +124,46 @@ fn lean_heap_calls_hand_large_blocks_back_to_the_os() {
     let v = vec![3u8; 1 << 16];
     assert!(v.iter().all(|&b| b == 3));
 }
+
+/// Kilobytes of anonymous memory the kernel backs with huge pages in this process now.
+fn anon_huge_kb() -> Option<u64> {
+    let rollup = std::fs::read_to_string("/proc/self/smaps_rollup").ok()?;
+    let line = rollup.lines().find(|l| l.starts_with("AnonHugePages:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// With huge pages on, fresh large blocks (zeroed or not) hold their data like any other,
+/// and where the kernel has transparent huge pages in `madvise` or `always` mode they are
+/// backed by huge pages while touched.
+#[test]
+fn huge_pages_back_fresh_large_blocks() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    GLOBAL.release();
+    GLOBAL.set_budget(0);
+    GLOBAL.set_huge_pages(true);
+    let n = 24 << 20; // spans at least ten whole 2 MB pages
+    let zeroed = vec![0u8; n];
+    assert!(zeroed.iter().all(|&v| v == 0));
+    let mut v = vec![0u32; n / 4];
+    for (i, x) in v.iter_mut().enumerate() {
+        *x = i as u32;
+    }
+    let thp = std::fs::read_to_string("/sys/kernel/mm/transparent_hugepage/enabled").unwrap_or_default();
+    let huge = anon_huge_kb();
+    assert!(v.iter().enumerate().all(|(i, &x)| x == i as u32));
+    GLOBAL.set_huge_pages(false);
+    drop((zeroed, v));
+    if thp.contains("[madvise]") || thp.contains("[always]") {
+        let kb = huge.expect("/proc/self/smaps_rollup has AnonHugePages");
+        assert!(
+            kb >= 2048,
+            "THP is on ({}) but no huge page backs the blocks",
+            thp.trim()
+        );
+    } else {
+        eprintln!(
+            "transparent huge pages off here ({:?}): contents checked only",
+            thp.trim()
+        );
+    }
+}
