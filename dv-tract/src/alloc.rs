@@ -167,7 +167,7 @@ unsafe impl<A: GlobalAlloc> GlobalAlloc for RetainLarge<A> {
         match self.take(large) {
             Some(p) => p,
             // SAFETY: a valid layout, no smaller than the caller's.
-            None => self.fresh(unsafe { self.inner.alloc(large) }, layout.size()),
+            None => self.fresh(unsafe { self.inner.alloc(large) }, layout),
         }
     }
 
@@ -176,15 +176,21 @@ unsafe impl<A: GlobalAlloc> GlobalAlloc for RetainLarge<A> {
             // SAFETY: as in `alloc`.
             return unsafe { self.inner.alloc_zeroed(layout) };
         };
-        match self.take(large) {
-            Some(p) => {
-                // SAFETY: `p` is a live block of at least `layout.size()` bytes, the caller's now.
-                unsafe { core::ptr::write_bytes(p, 0, layout.size()) };
-                p
-            }
+        let p = match self.take(large) {
+            Some(p) => p,
+            // Huge pages must be asked for before the first touch, and a huge-page-aligned
+            // `alloc_zeroed` touches (std's System zeroes over-aligned blocks by hand): take
+            // the block unzeroed, mark it, then zero it here.
+            // SAFETY: as in `alloc`.
+            None if self.huge_eligible(layout) => self.fresh(unsafe { self.inner.alloc(large) }, layout),
             // SAFETY: as in `alloc`; a fresh block from `inner` may come zeroed for free.
-            None => self.fresh(unsafe { self.inner.alloc_zeroed(large) }, layout.size()),
+            None => return unsafe { self.inner.alloc_zeroed(large) },
+        };
+        if !p.is_null() {
+            // SAFETY: `p` is a live block of at least `layout.size()` bytes, the caller's now.
+            unsafe { core::ptr::write_bytes(p, 0, layout.size()) };
         }
+        p
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
@@ -224,13 +230,18 @@ unsafe impl<A: GlobalAlloc> GlobalAlloc for RetainLarge<A> {
 }
 
 impl<A> RetainLarge<A> {
-    /// A fresh large block from `inner` (`len` bytes asked for): asks for huge pages on it
-    /// when [`RetainLarge::set_huge_pages`] is on.
-    fn fresh(&self, ptr: *mut u8, len: usize) -> *mut u8 {
-        if !ptr.is_null() && len >= HUGE_BLOCK && self.huge.load(Ordering::Relaxed) {
-            advise_huge(ptr, len);
+    /// A fresh large block from `inner` for `layout` (the request, not the rounded one):
+    /// asks for huge pages on it when [`RetainLarge::set_huge_pages`] is on.
+    fn fresh(&self, ptr: *mut u8, layout: Layout) -> *mut u8 {
+        if !ptr.is_null() && self.huge_eligible(layout) {
+            advise_huge(ptr, layout.size());
         }
         ptr
+    }
+
+    /// Whether a fresh block for `layout` gets huge pages now.
+    fn huge_eligible(&self, layout: Layout) -> bool {
+        layout.size() >= HUGE_BLOCK && self.huge.load(Ordering::Relaxed)
     }
 
     /// The class-rounded layout of a large request; `None` for small ones. Requests of at

@@ -132,14 +132,54 @@ fn anon_huge_kb() -> Option<u64> {
     line.split_whitespace().nth(1)?.parse().ok()
 }
 
+/// Kilobytes of huge pages a plain 8 MB map marked `MADV_HUGEPAGE` gets when touched: the
+/// control for [`huge_pages_back_fresh_large_blocks`] (0 where the kernel grants none now:
+/// THP off, or none free; this build machine's kernel stopped granting them mid-session).
+#[cfg(target_os = "linux")]
+fn control_huge_kb() -> u64 {
+    const N: usize = 8 << 20;
+    let before = anon_huge_kb().unwrap_or(0);
+    #[allow(unsafe_code)]
+    // SAFETY: a fresh private anonymous map of N bytes, advised and written only inside
+    // itself, unmapped once with the same length; nothing else points into it.
+    let during = unsafe {
+        let p = libc::mmap(
+            std::ptr::null_mut(),
+            N,
+            libc::PROT_READ | libc::PROT_WRITE,
+            libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
+            -1,
+            0,
+        );
+        if p == libc::MAP_FAILED {
+            return 0;
+        }
+        let start = (p as usize).next_multiple_of(2 << 20);
+        libc::madvise(start as *mut libc::c_void, 4 << 20, libc::MADV_HUGEPAGE);
+        std::ptr::write_bytes(start as *mut u8, 1, 4 << 20);
+        let during = anon_huge_kb().unwrap_or(0);
+        libc::munmap(p, N);
+        during
+    };
+    during.saturating_sub(before)
+}
+
 /// With huge pages on, fresh large blocks (zeroed or not) hold their data like any other,
-/// and where the kernel has transparent huge pages in `madvise` or `always` mode they are
-/// backed by huge pages while touched.
+/// and whenever the kernel grants huge pages to a plain marked map (the control), it grants
+/// them to these blocks too.
 #[test]
 fn huge_pages_back_fresh_large_blocks() {
     let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     GLOBAL.release();
     GLOBAL.set_budget(0);
+    // Fresh maps, as the pipeline's lean heap has them: a block from glibc's heap may reuse
+    // pages an earlier test touched, which stay small.
+    dv_tract::alloc::map_large_blocks(1 << 20);
+    #[cfg(target_os = "linux")]
+    let control = control_huge_kb();
+    #[cfg(not(target_os = "linux"))]
+    let control = 0;
+    let before = anon_huge_kb().unwrap_or(0);
     GLOBAL.set_huge_pages(true);
     let n = 24 << 20; // spans at least ten whole 2 MB pages
     let zeroed = vec![0u8; n];
@@ -148,22 +188,16 @@ fn huge_pages_back_fresh_large_blocks() {
     for (i, x) in v.iter_mut().enumerate() {
         *x = i as u32;
     }
-    let thp = std::fs::read_to_string("/sys/kernel/mm/transparent_hugepage/enabled").unwrap_or_default();
-    let huge = anon_huge_kb();
+    let ours = anon_huge_kb().unwrap_or(0).saturating_sub(before);
     assert!(v.iter().enumerate().all(|(i, &x)| x == i as u32));
     GLOBAL.set_huge_pages(false);
     drop((zeroed, v));
-    if thp.contains("[madvise]") || thp.contains("[always]") {
-        let kb = huge.expect("/proc/self/smaps_rollup has AnonHugePages");
+    if control >= 2048 {
         assert!(
-            kb >= 2048,
-            "THP is on ({}) but no huge page backs the blocks",
-            thp.trim()
+            ours >= 2048,
+            "a plain marked map got {control} kB of huge pages, the blocks {ours} kB"
         );
     } else {
-        eprintln!(
-            "transparent huge pages off here ({:?}): contents checked only",
-            thp.trim()
-        );
+        eprintln!("the kernel grants no huge pages here now (control {control} kB): contents checked only");
     }
 }
