@@ -22,9 +22,11 @@ pub(crate) fn retain(bytes: usize) {
     GLOBAL.set_budget(bytes);
 }
 
-/// Turns the allocator's huge pages for fresh large blocks on or off.
+/// Turns the allocator's huge pages for fresh large blocks on or off. Never on over mimalloc
+/// (the static x86_64 build), which keeps freed large blocks mapped for reuse
+/// (`dv_tract::alloc::RetainLarge::set_huge_pages`).
 pub(crate) fn huge_pages(on: bool) {
-    GLOBAL.set_huge_pages(on);
+    GLOBAL.set_huge_pages(on && !cfg!(all(target_env = "musl", target_arch = "x86_64")));
 }
 
 // The static x86_64 build: musl's malloc is slow for tract's per-op buffers (see Cargo.toml).

@@ -54,9 +54,10 @@ pub struct ModelArgs {
     /// higher at 640x480, frames within the noise (dv-tract/README.md, "Session 8")
     #[arg(long)]
     pub keep_heap: bool,
-    /// Back large tensors with 4 kB pages only: by default fresh blocks of 4 MB and more ask
+    /// Back large tensors with 4 kB pages only: by default fresh blocks of 2 MB and more ask
     /// the kernel for transparent huge pages (Linux THP in `madvise` or `always` mode), which
-    /// saves most of a frame's page faults (dv-cli/README.md, "Allocator")
+    /// saves most of a frame's page faults (dv-cli/README.md, "Allocator"; off anyway with
+    /// --keep-heap and in the static x86_64 build)
     #[arg(long)]
     pub small_pages: bool,
     /// Fail unless the model covers disparities up to this many pixels
@@ -178,7 +179,8 @@ impl ModelArgs {
     /// A pipeline for the bundle with these options.
     pub fn pipeline(&self, bundle: Bundle, keep_steps: bool) -> Result<Pipeline> {
         crate::retain(self.retain.saturating_mul(1 << 20));
-        crate::huge_pages(!self.small_pages);
+        // Not with the kept heap: glibc then serves large blocks from a heap it reuses.
+        crate::huge_pages(!self.small_pages && !self.keep_heap);
         let options = Options {
             memory_limit_mb: self.memory_limit,
             keep_steps,

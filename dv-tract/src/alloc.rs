@@ -97,7 +97,11 @@ impl<A> RetainLarge<A> {
     /// `madvise` or `always` mode honour; elsewhere a no-op): a frame's tensors come fresh
     /// from the OS every pass, and faulting them in 4 kB at a time cost ~70 k page faults and
     /// ~15 % of a 640×480 frame. Only the 2 MB pages wholly inside the bytes asked for are
-    /// marked, so nothing past a request becomes resident.
+    /// marked, so nothing past a request becomes resident. Meant for an `A` that maps such
+    /// blocks on their own and unmaps them on free (glibc with
+    /// [`map_large_blocks`]`(HUGE_BLOCK)` or lower, musl): in an allocator that keeps and
+    /// reuses freed ranges (glibc's heap, mimalloc's segments) `khugepaged` may turn marked,
+    /// freed ranges back into resident huge pages.
     pub fn set_huge_pages(&self, on: bool) {
         self.huge.store(on, Ordering::Relaxed);
     }
@@ -261,7 +265,10 @@ impl<A> RetainLarge<A> {
     }
 }
 
-/// Fresh blocks at least this large get huge pages under [`RetainLarge::set_huge_pages`].
+/// Fresh blocks at least this large get huge pages under [`RetainLarge::set_huge_pages`]:
+/// no smaller than the pipeline's lean-heap mmap threshold, so under glibc only blocks
+/// mapped on their own are marked. A marked range inside a heap that is trimmed and reused would let
+/// `khugepaged` collapse its freed, nearly empty 2 MB ranges back into resident huge pages.
 pub const HUGE_BLOCK: usize = 2 << 20;
 
 /// The transparent huge page size of x86-64 and of aarch64 with 4 kB pages.

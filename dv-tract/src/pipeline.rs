@@ -50,7 +50,7 @@ pub struct Options {
     /// `dv_core::pointwise` and a stride-2 3×3×3 one (with the stride-1 ones behind it) by
     /// `dv_core::conv3d` (same result within f32 rounding; for comparisons).
     pub layers_in_graph: bool,
-    /// Keep peak RSS near the live heap: [`Pipeline::new`] has the C heap map blocks of 4 MB
+    /// Keep peak RSS near the live heap: [`Pipeline::new`] has the C heap map blocks of 2 MB
     /// and more straight from the OS ([`crate::alloc::map_large_blocks`], process-wide) and
     /// each graph run starts by handing free heap pages back ([`crate::alloc::trim_heap`]).
     /// glibc otherwise keeps earlier runs' freed tensors resident and the next run's peak
@@ -65,8 +65,15 @@ pub struct Options {
 /// of a few MB (at 640×480 its 8.4 MB `Pad` outputs) are mapped and unmapped whole instead
 /// of fragmenting the heap. Session 13 (Zen 3, 640×480, peak RSS on one / two threads): 32
 /// MB 147–167 / 161–166 MB, 10–16 MB 148–167 / 162–163 MB, 8 and 4 MB 122 / 123 MB with
-/// frames within the run-to-run noise (`dv-tract/README.md`).
-const LEAN_HEAP_MMAP_BYTES: usize = 4 << 20;
+/// frames within the run-to-run noise (`dv-tract/README.md`). Session 16 lowered it to 2 MB
+/// so that the encoder's 2–4 MB tensors are mapped on their own and get huge pages
+/// (`alloc::HUGE_BLOCK`): peak RSS 132.5–134.4 / 138.9–139.1 MB, against 138.9–139.4 /
+/// 145.0–147.1 MB with 4 MB (and those blocks in small pages), and the encoder 33 against
+/// 42 ms on one thread (dv-cli/README.md, "Allocator").
+const LEAN_HEAP_MMAP_BYTES: usize = 2 << 20;
+
+// Blocks marked for huge pages must be mapped on their own (`alloc::HUGE_BLOCK`).
+const _: () = assert!(LEAN_HEAP_MMAP_BYTES <= crate::alloc::HUGE_BLOCK);
 
 /// Most threads accepted by [`Options::threads`].
 pub const MAX_THREADS: usize = 256;
