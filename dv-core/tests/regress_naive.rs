@@ -50,11 +50,38 @@ fn naive(cost: &[f32], h: usize, w: usize) -> (Vec<f64>, Vec<f64>) {
     (disp, unc)
 }
 
-fn check(cost: &[f32], h: usize, w: usize) -> Result<(), TestCaseError> {
+/// An `h × w` grid's cost (`L` levels) uniform in `±scale`, drawn from `rng`.
+fn uniform_cost(rng: &mut dv_core::Pcg32, h: usize, w: usize, scale: f32) -> Vec<f32> {
+    (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect()
+}
+
+/// Two near-equal modes at levels `a` and `b` (`gap` apart) on a uniform `±scale` floor.
+fn bimodal_cost(
+    rng: &mut dv_core::Pcg32,
+    (h, w): (usize, usize),
+    (a, b): (usize, usize),
+    gap: f32,
+    scale: f32,
+) -> Vec<f32> {
+    let mut cost = uniform_cost(rng, h, w, scale);
+    for c in 0..h * w {
+        cost[a * h * w + c] = scale + 1.0;
+        cost[b * h * w + c] = scale + 1.0 + gap;
+    }
+    cost
+}
+
+/// The fused regression's disparity and uncertainty, and the naive reference's.
+#[allow(clippy::type_complexity)]
+fn both(cost: &[f32], h: usize, w: usize) -> ((Vec<f32>, Vec<f32>), (Vec<f64>, Vec<f64>)) {
     let grid = Grid::new(h, w).unwrap();
     let (mut d, mut u) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
     regress::regress::<L>(cost, grid, &mut d, &mut u).unwrap();
-    let (nd, nu) = naive(cost, h, w);
+    ((d, u), naive(cost, h, w))
+}
+
+fn check(cost: &[f32], h: usize, w: usize) -> Result<(), TestCaseError> {
+    let ((d, u), (nd, nu)) = both(cost, h, w);
     for p in 0..d.len() {
         prop_assert!(d[p].is_finite() && u[p].is_finite(), "non-finite at {p}");
         prop_assert!((d[p] as f64 - nd[p]).abs() < 1e-4, "d[{p}] {} vs {}", d[p], nd[p]);
@@ -71,8 +98,7 @@ proptest! {
         scale in prop::sample::select(vec![0.1f32, 1.0, 8.0, 60.0]),
         seed in any::<u64>(),
     ) {
-        let mut rng = dv_core::Pcg32::new(seed);
-        let cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
+        let cost = uniform_cost(&mut dv_core::Pcg32::new(seed), h, w, scale);
         check(&cost, h, w)?;
     }
 
@@ -85,14 +111,8 @@ proptest! {
         scale in prop::sample::select(vec![1.0f32, 30.0, 120.0, 250.0]),
         seed in any::<u64>(),
     ) {
-        let (h, w) = (2, 3);
-        let mut rng = dv_core::Pcg32::new(seed);
-        let mut cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
-        for c in 0..h * w {
-            cost[a * h * w + c] = scale + 1.0;
-            cost[b * h * w + c] = scale + 1.0 + gap;
-        }
-        check(&cost, h, w)?;
+        let cost = bimodal_cost(&mut dv_core::Pcg32::new(seed), (2, 3), (a, b), gap, scale);
+        check(&cost, 2, 3)?;
     }
 
     /// Sharp single peaks (the trained network's usual output) at random bins.
@@ -130,8 +150,7 @@ fn steep_peaks_on_both_sides_of_the_exact_fallback() {
 fn extreme_logits_stay_finite_and_exact() {
     let (h, w) = (2, 3);
     for scale in [1e3f32, 1e4, 1e30, 3e38] {
-        let mut rng = dv_core::Pcg32::new(scale.to_bits() as u64);
-        let cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
+        let cost = uniform_cost(&mut dv_core::Pcg32::new(scale.to_bits() as u64), h, w, scale);
         check(&cost, h, w).unwrap_or_else(|e| panic!("scale {scale}: {e}"));
     }
     // One huge logit among very negative ones, and the all-equal cost (uniform: d = 95.5).
@@ -149,8 +168,7 @@ fn extreme_logits_stay_finite_and_exact() {
 /// An `h × w` grid, a cost uniform in `±scale` from `seed`, and its full regression.
 fn random_frame(h: usize, w: usize, seed: u64, scale: f32) -> (Grid, Vec<f32>, Vec<f32>, Vec<f32>) {
     let grid = Grid::new(h, w).unwrap();
-    let mut rng = dv_core::Pcg32::new(seed);
-    let cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
+    let cost = uniform_cost(&mut dv_core::Pcg32::new(seed), h, w, scale);
     let (mut d, mut u) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
     regress::regress::<L>(&cost, grid, &mut d, &mut u).unwrap();
     (grid, cost, d, u)
@@ -223,10 +241,7 @@ fn worst_error_has_margin() {
     let (h, w) = (2, 3);
     let mut worst = [0.0f64; 4]; // random d, random u, bimodal d, bimodal u
     let mut measure = |cost: &[f32], slot: usize| {
-        let grid = Grid::new(h, w).unwrap();
-        let (mut d, mut u) = (vec![0.0; grid.pixels()], vec![0.0; grid.pixels()]);
-        regress::regress::<L>(cost, grid, &mut d, &mut u).unwrap();
-        let (nd, nu) = naive(cost, h, w);
+        let ((d, u), (nd, nu)) = both(cost, h, w);
         for p in 0..d.len() {
             worst[slot] = worst[slot].max((d[p] as f64 - nd[p]).abs());
             worst[slot + 1] = worst[slot + 1].max((u[p] as f64 - nu[p]).abs());
@@ -235,17 +250,11 @@ fn worst_error_has_margin() {
     for seed in 0..64u64 {
         let mut rng = dv_core::Pcg32::new(seed);
         let scale = [0.1f32, 1.0, 8.0, 60.0][seed as usize % 4];
-        let cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
-        measure(&cost, 0);
+        measure(&uniform_cost(&mut rng, h, w, scale), 0);
         let (a, b) = (seed as usize % 12, 30 + seed as usize % 18);
         let scale = [1.0f32, 30.0, 120.0, 250.0][(seed / 4) as usize % 4];
         let gap = 0.3 * (2.0 * rng.uniform() - 1.0);
-        let mut cost: Vec<f32> = (0..L * h * w).map(|_| scale * (2.0 * rng.uniform() - 1.0)).collect();
-        for c in 0..h * w {
-            cost[a * h * w + c] = scale + 1.0;
-            cost[b * h * w + c] = scale + 1.0 + gap;
-        }
-        measure(&cost, 2);
+        measure(&bimodal_cost(&mut rng, (h, w), (a, b), gap, scale), 2);
     }
     println!(
         "worst |error| px: random d {:.2e} u {:.2e}; bimodal d {:.2e} u {:.2e}",

@@ -267,8 +267,9 @@ impl<A> RetainLarge<A> {
 
 /// Fresh blocks at least this large get huge pages under [`RetainLarge::set_huge_pages`]:
 /// no smaller than the pipeline's lean-heap mmap threshold, so under glibc only blocks
-/// mapped on their own are marked. A marked range inside a heap that is trimmed and reused would let
-/// `khugepaged` collapse its freed, nearly empty 2 MB ranges back into resident huge pages.
+/// mapped on their own are marked. A marked range inside a heap that is trimmed and reused
+/// would let `khugepaged` collapse its freed, nearly empty 2 MB ranges back into resident
+/// huge pages.
 pub const HUGE_BLOCK: usize = 2 << 20;
 
 /// The transparent huge page size of x86-64 and of aarch64 with 4 kB pages.
