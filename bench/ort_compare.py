@@ -70,7 +70,7 @@ def main() -> None:
     p.add_argument("--threads", default="1,2")
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--json", help="also write the rows here")
-    p.add_argument("--retain", type=int, default=0, help="dv's --retain budget (MB) for the tract side")
+    p.add_argument("--retain", default="auto", help="dv's --retain budget for the tract side: MB or auto (its default)")
     a = p.parse_args()
     w, h = (int(v) for v in a.size.lower().split("x"))
     pw, ph = -(-w // 16) * 16, -(-h // 16) * 16  # the pad multiple of the shipped bundle

@@ -394,7 +394,7 @@ def main() -> None:
     p.add_argument("--precisions", default="f32,int8")
     p.add_argument("--threads", default="1,2")
     p.add_argument("--runs", type=int, default=3)
-    p.add_argument("--retain", type=int, default=0, help="dv's --retain budget (MB) for the speed runs")
+    p.add_argument("--retain", default="auto", help="dv's --retain budget for the speed runs: MB or auto (its default)")
     p.add_argument("--skip-speed", action="store_true")
     a = p.parse_args()
     a.sizes, a.int8_sizes = a.sizes.split(","), a.int8_sizes.split(",")

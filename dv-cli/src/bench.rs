@@ -120,6 +120,8 @@ fn child(a: &BenchArgs) -> Result<ExitCode> {
         "phases_ms": stage(&|t| ms(t.phases)),
         "frame_ms": stage(&|t| ms(t.total)),
         "peak_rss_mb": peak_rss_mb(),
+        "retain": a.model.retain.to_string(),
+        "retain_budget_mb": crate::retain_budget() >> 20,
     });
     println!("{v}");
     Ok(ExitCode::SUCCESS)
@@ -141,12 +143,13 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     let mut failed = 0;
     if !a.json {
         println!(
-            "dv bench {}x{}, median of {} frames, {} (cores available: {})",
+            "dv bench {}x{}, median of {} frames, {} (cores available: {}), --retain {}",
             a.size.0,
             a.size.1,
             a.runs,
             std::env::consts::ARCH,
-            std::thread::available_parallelism().map_or(0, |n| n.get())
+            std::thread::available_parallelism().map_or(0, |n| n.get()),
+            a.model.retain
         );
         println!(
             "{:<6} {:>3} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9} {:>8}",

@@ -17,9 +17,15 @@ use std::process::ExitCode;
 /// command sets its `--retain` budget ([`retain`]).
 const RETAIN_BYTES: usize = 0;
 
-/// Sets the allocator's budget of retained bytes.
+/// Sets the allocator's budget of retained bytes, freeing retained blocks past it.
 pub(crate) fn retain(bytes: usize) {
     GLOBAL.set_budget(bytes);
+    GLOBAL.trim_to(bytes);
+}
+
+/// The allocator's budget of retained bytes now.
+pub(crate) fn retain_budget() -> usize {
+    GLOBAL.budget()
 }
 
 /// Turns the allocator's huge pages for fresh large blocks on or off. Never on over mimalloc

@@ -42,9 +42,10 @@ pub struct ModelArgs {
     pub memory_limit: usize,
     /// Keep up to this many MB of freed large buffers for the next pass's identical tensors:
     /// faster, but resident (dv-cli/README.md, "Allocator"; 1024 makes a 640x480 frame ~20 %
-    /// faster for ~190 MB more RSS); 0 = off
-    #[arg(long, default_value_t = 0, value_name = "MB")]
-    pub retain: usize,
+    /// faster for ~190 MB more RSS); 0 = off; `auto`: as many as keep each frame's estimated
+    /// peak under 150 MB (none at 640x480, ~70 MB at 320x240)
+    #[arg(long, default_value = "auto", value_name = "MB|auto", value_parser = parse_retain)]
+    pub retain: Retain,
     /// Run every aggregator layer in tract: otherwise their convolutions of the volume (1x1x1
     /// and stride-2 3x3x3) and their top (upsampling interleave, skip, head) run in dv-core
     /// (faster, less memory; for comparisons)
@@ -64,6 +65,41 @@ pub struct ModelArgs {
     #[arg(long, value_name = "PX")]
     pub max_disp: Option<f32>,
 }
+
+/// How many freed large buffers the allocator keeps for reuse (`--retain`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Retain {
+    /// Per frame, as many bytes as keep the frame's estimated peak under [`AUTO_PEAK_MB`]
+    /// ([`Pipeline::retain_budget`]).
+    Auto,
+    /// A fixed budget in MB (0: off).
+    Mb(usize),
+}
+
+/// The peak RSS `--retain auto` keeps a frame under (MB): the pipeline's goal at 640×480.
+pub const AUTO_PEAK_MB: usize = 150;
+
+impl std::fmt::Display for Retain {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Retain::Auto => f.write_str("auto"),
+            Retain::Mb(mb) => write!(f, "{mb}"),
+        }
+    }
+}
+
+/// Parses `auto` or a whole number of MB.
+pub fn parse_retain(s: &str) -> Result<Retain, String> {
+    if s.eq_ignore_ascii_case("auto") {
+        return Ok(Retain::Auto);
+    }
+    s.parse()
+        .map(Retain::Mb)
+        .map_err(|_| format!("`{s}` is neither `auto` nor a whole number of MB"))
+}
+
+/// Whether frames set their own retain budget (`--retain auto`).
+static AUTO_RETAIN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// Parses `f32`, `f16` or `int8`.
 pub fn parse_precision(s: &str) -> Result<Precision, String> {
@@ -178,7 +214,12 @@ impl ModelArgs {
 
     /// A pipeline for the bundle with these options.
     pub fn pipeline(&self, bundle: Bundle, keep_steps: bool) -> Result<Pipeline> {
-        crate::retain(self.retain.saturating_mul(1 << 20));
+        let (auto, mb) = match self.retain {
+            Retain::Auto => (true, 0), // set per frame, once its size is known
+            Retain::Mb(mb) => (false, mb),
+        };
+        AUTO_RETAIN.store(auto, std::sync::atomic::Ordering::Relaxed);
+        crate::retain(mb.saturating_mul(1 << 20));
         // Not with the kept heap: glibc then serves large blocks from a heap it reuses.
         crate::huge_pages(!self.small_pages && !self.keep_heap);
         let options = Options {
@@ -204,6 +245,9 @@ impl ModelArgs {
 
 /// One frame with `method`.
 pub fn frame(p: &mut Pipeline, left: &Rgb, right: &Rgb, method: &Method, seed: u64) -> Result<Output> {
+    if AUTO_RETAIN.load(std::sync::atomic::Ordering::Relaxed) {
+        crate::retain(p.retain_budget(left.width, left.height, AUTO_PEAK_MB << 20));
+    }
     let l = Image::new(left.width, left.height, &left.data);
     let r = Image::new(right.width, right.height, &right.data);
     Ok(match method {

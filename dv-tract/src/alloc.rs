@@ -87,9 +87,14 @@ impl<A> RetainLarge<A> {
     }
 
     /// Changes the budget of retained bytes (0: retain nothing from now on; blocks already
-    /// retained stay until reused or [`RetainLarge::release`]d).
+    /// retained stay until reused, [`RetainLarge::trim_to`] or [`RetainLarge::release`]).
     pub fn set_budget(&self, bytes: usize) {
         self.budget.store(bytes, Ordering::Relaxed);
+    }
+
+    /// The budget of retained bytes.
+    pub fn budget(&self) -> usize {
+        self.budget.load(Ordering::Relaxed)
     }
 
     /// Asks the kernel to back fresh blocks of at least [`HUGE_BLOCK`] bytes with
@@ -330,9 +335,23 @@ impl<A: GlobalAlloc> RetainLarge<A> {
     /// Frees every retained block back to the inner allocator (e.g. after the last frame of
     /// a size, to return the memory to the OS).
     pub fn release(&self) {
+        self.trim_to(0);
+    }
+
+    /// Frees retained blocks back to the inner allocator, largest first, until at most
+    /// `bytes` stay retained (e.g. after lowering the budget for a larger frame, whose peak
+    /// would otherwise stack on blocks kept for a smaller one).
+    pub fn trim_to(&self, bytes: usize) {
         loop {
             let next = self.with_cache(|c| {
-                let b = c.blocks.iter_mut().find(|b| !b.ptr.is_null())?;
+                if c.bytes <= bytes {
+                    return None;
+                }
+                let b = c
+                    .blocks
+                    .iter_mut()
+                    .filter(|b| !b.ptr.is_null())
+                    .max_by_key(|b| b.size)?;
                 c.bytes -= b.size;
                 Some(core::mem::replace(b, EMPTY))
             });

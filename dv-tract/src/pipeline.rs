@@ -784,8 +784,13 @@ pub(crate) fn input_shapes(channels: usize) -> [(usize, usize, usize); 3] {
 
 /// Padded size of one side.
 pub(crate) fn padded(side: usize, multiple: usize) -> usize {
-    side.div_ceil(multiple) * multiple
+    side.div_ceil(multiple).saturating_mul(multiple)
 }
+
+/// What a process running a [`Pipeline`] holds besides its frame's working memory
+/// ([`Pipeline::memory_estimate`]): program, bundle, plans, C heap (32 MB; the `dv` binary
+/// with the reference bundle peaks at 39 MB on a 160×128 frame, whose estimate is 13 MB).
+pub const RESIDENT_BASE: usize = 32 << 20;
 
 /// Largest accepted input side.
 pub const MAX_SIDE: usize = 8192;
@@ -838,12 +843,38 @@ impl Pipeline {
     }
 
     /// Estimated working memory (bytes) of a frame of padded size `width × height`.
+    /// Saturates at `usize::MAX` (sizes past what a 32-bit target can address).
     pub fn memory_estimate(&self, width: usize, height: usize) -> usize {
         let m = self.bundle.manifest();
-        let cells = (width / 4) * (height / 4);
-        let vol = m.channels * LEVELS * cells;
-        // f16 volume + the f32 graph input + graph activations (~ the volume again) + workspace.
-        vol * 2 + vol * 4 * 2 + 8 * LEVELS * cells * 4 + 16 * width * height * 4
+        let (w, h) = (width as u128, height as u128);
+        let cells = (w / 4).saturating_mul(h / 4);
+        // Per cell: the f16 volume, the f32 graph input, graph activations (~ the volume
+        // again), the cost-sized buffers; per pixel, the workspace (16 f32).
+        let per_cell = (m.channels * LEVELS * (2 + 4 * 2) + 8 * LEVELS * 4) as u128;
+        let bytes = cells
+            .saturating_mul(per_cell)
+            .saturating_add(w.saturating_mul(h).saturating_mul(16 * 4));
+        usize::try_from(bytes).unwrap_or(usize::MAX)
+    }
+
+    /// The padded size a `width × height` pair runs at (each side up to the bundle's
+    /// `pad_multiple`).
+    pub fn padded_size(&self, width: usize, height: usize) -> (usize, usize) {
+        let m = self.bundle.manifest().pad_multiple;
+        (padded(width, m), padded(height, m))
+    }
+
+    /// Bytes of freed large buffers a [`crate::alloc::RetainLarge`] may keep between the
+    /// graph runs of `width × height` frames (unpadded) so that the process's peak stays
+    /// under `peak` bytes: `peak` less the frame's [`Pipeline::memory_estimate`] and
+    /// [`RESIDENT_BASE`], 0 when those leave no room. Retained blocks are resident, so the peak
+    /// is at most the lean one plus the budget, and the estimate is above the lean peak's
+    /// frame-sized part (at 640×480 the estimate is 197 MB and the whole process peaks at
+    /// ~135 MB, at 320×240 49 MB and ~57 MB): a small frame gets its tensors reused without
+    /// page faults (~17 % faster at 320×240), a 640×480 one (no room under 150 MB) runs lean.
+    pub fn retain_budget(&self, width: usize, height: usize, peak: usize) -> usize {
+        let (pw, ph) = self.padded_size(width, height);
+        peak.saturating_sub(self.memory_estimate(pw, ph).saturating_add(RESIDENT_BASE))
     }
 
     fn check_inputs(&self, left: &Image<'_>, right: &Image<'_>) -> Result<(usize, usize)> {
@@ -868,8 +899,7 @@ impl Pipeline {
                 )));
             }
         }
-        let m = self.bundle.manifest().pad_multiple;
-        let (pw, ph) = (padded(w, m), padded(h, m));
+        let (pw, ph) = self.padded_size(w, h);
         let need = self.memory_estimate(pw, ph);
         if need > self.options.memory_limit_mb << 20 {
             return Err(Error::MemoryLimit {

@@ -52,6 +52,26 @@ fn nothing_is_kept_past_the_budget() {
 }
 
 #[test]
+fn trim_to_frees_the_largest_blocks_down_to_its_bound() {
+    let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    GLOBAL.release();
+    GLOBAL.set_budget(64 << 20);
+    drop(vec![1u8; BIG]); // class 3 MiB
+    drop(vec![1u8; 6 << 20]); // class 6 MiB
+    drop(vec![1u8; 1 << 20]); // class 1 MiB
+    let all = GLOBAL.retained();
+    assert!(all >= 10 << 20, "retained {all}");
+    GLOBAL.trim_to(all); // already within: nothing freed
+    assert_eq!(GLOBAL.retained(), all);
+    GLOBAL.trim_to(5 << 20); // the 6 MiB block goes first, leaving 3 + 1 MiB
+    let left = GLOBAL.retained();
+    assert!(((4 << 20)..=(5 << 20)).contains(&left), "retained {left}");
+    GLOBAL.trim_to(0);
+    assert_eq!(GLOBAL.retained(), 0);
+    assert_eq!(GLOBAL.budget(), 64 << 20, "trimming leaves the budget alone");
+}
+
+#[test]
 fn realloc_keeps_the_contents_across_classes() {
     let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let mut v: Vec<u32> = (0..1000).collect(); // small

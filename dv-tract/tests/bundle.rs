@@ -210,3 +210,24 @@ fn bad_inputs_are_refused_before_work() {
     assert!(matches!(p.run(&a, &a, &bad_cfg, 0), Err(Error::Core(_))), "config");
     assert!(p.run(&a, &a, &cfg, 0).is_ok(), "a good pair still runs");
 }
+
+#[test]
+fn retain_budget_is_the_room_left_under_the_peak() {
+    let p = Pipeline::new(Bundle::load(shipped()).unwrap(), Options::default()).unwrap();
+    let peak = 150usize << 20;
+    let room = |w, h| p.retain_budget(w, h, peak);
+    // 640×480: the estimate alone (197 MB) is past 150 MB, so nothing is retained.
+    assert_eq!(room(640, 480), 0);
+    // 320×240: exactly the peak less the estimate and the resident base.
+    let (pw, ph) = p.padded_size(320, 240);
+    assert_eq!((pw, ph), (320, 240));
+    let want = peak - p.memory_estimate(pw, ph) - dv_tract::pipeline::RESIDENT_BASE;
+    assert_eq!(room(320, 240), want);
+    assert!(want > 50 << 20, "{want}");
+    // Never more for a larger frame; padding counts (317×239 runs as 320×240).
+    assert!(room(160, 128) > room(320, 240) && room(480, 352) < room(320, 240));
+    assert_eq!(room(317, 239), room(320, 240));
+    // Absurd sizes saturate instead of overflowing.
+    assert_eq!(room(usize::MAX, usize::MAX), 0);
+    assert_eq!(p.memory_estimate(usize::MAX, usize::MAX), usize::MAX);
+}

@@ -406,20 +406,16 @@ fn model_info_check_convert_and_nnef_inference() {
 
 #[test]
 fn bench_reports_every_stage() {
-    let o = ok(&[
-        "bench",
-        "--size",
-        "64x32",
-        "--runs",
-        "1",
-        "--precisions",
-        "f32,int8",
-        "--json",
-    ]);
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
-    let rows = v["results"].as_array().unwrap();
+    // One frame of 64×32 per setting, `extra` appended; the JSON rows.
+    let bench = |extra: &[&str]| -> Vec<serde_json::Value> {
+        let mut args = vec!["bench", "--size", "64x32", "--runs", "1", "--json"];
+        args.extend_from_slice(extra);
+        let v: serde_json::Value = serde_json::from_slice(&ok(&args).stdout).expect("json");
+        v["results"].as_array().unwrap().clone()
+    };
+    let rows = bench(&["--precisions", "f32,int8"]);
     assert_eq!(rows.len(), 2);
-    for r in rows {
+    for r in &rows {
         for k in [
             "encoder_ms",
             "volume_ms",
@@ -438,7 +434,13 @@ fn bench_reports_every_stage() {
         assert!(regress <= sampler_outside + 1e-3, "{r}");
         assert_eq!(r["passes"], default_preset().config().steps);
         assert!(r["peak_rss_mb"].as_f64().unwrap() > 1.0);
+        // By default a frame this small may keep its freed tensors: its estimate leaves
+        // almost all of the 150 MB peak.
+        assert_eq!(r["retain"], "auto", "{r}");
+        assert!(r["retain_budget_mb"].as_u64().unwrap() > 100, "{r}");
     }
+    let fixed = bench(&["--precisions", "f32", "--retain", "0"]);
+    assert_eq!(fixed[0]["retain_budget_mb"], 0, "{fixed:?}");
 }
 
 /// Runs a bad command line: it must fail with a clear one-line message, no panic, and leave
@@ -542,6 +544,7 @@ fn bad_input_fails_cleanly() {
         (vec!["eval", "--format", "kitti2015", syn], "image_2"),
         (vec!["eval", "--format", "synthetic", "/no/such/dir"], "not a folder"),
         (vec!["bench", "--size", "5x5"], "16 to 8192"),
+        (vec!["bench", "--retain", "lots"], "neither `auto`"),
         (vec!["model", "check", "/no/such/bundle"], "cannot read"),
     ];
     assert!(cases.len() >= 15);
