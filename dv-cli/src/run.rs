@@ -43,7 +43,7 @@ pub struct ModelArgs {
     /// Keep up to this many MB of freed large buffers for the next pass's identical tensors:
     /// faster, but resident (dv-cli/README.md, "Allocator"; 1024 makes a 640x480 frame ~20 %
     /// faster for ~190 MB more RSS); 0 = off; `auto`: as many as keep each frame's estimated
-    /// peak under 150 MB (none at 640x480, ~70 MB at 320x240)
+    /// peak under 150 MB (none at 640x480 or with int8 graphs, ~70 MB at 320x240)
     #[arg(long, default_value = "auto", value_name = "MB|auto", value_parser = parse_retain)]
     pub retain: Retain,
     /// Run every aggregator layer in tract: otherwise their convolutions of the volume (1x1x1

@@ -872,7 +872,13 @@ impl Pipeline {
     /// frame-sized part (at 640×480 the estimate is 197 MB and the whole process peaks at
     /// ~135 MB, at 320×240 49 MB and ~57 MB): a small frame gets its tensors reused without
     /// page faults (~17 % faster at 320×240), a 640×480 one (no room under 150 MB) runs lean.
+    /// Always 0 with [`Precision::Int8`]: the estimate is for float graphs, and tract runs the
+    /// int8 graphs' quantize-dequantize pairs in float with several times their memory
+    /// (a 320×240 frame peaks at ~156 MB lean).
     pub fn retain_budget(&self, width: usize, height: usize, peak: usize) -> usize {
+        if self.options.precision == Precision::Int8 {
+            return 0;
+        }
         let (pw, ph) = self.padded_size(width, height);
         peak.saturating_sub(self.memory_estimate(pw, ph).saturating_add(RESIDENT_BASE))
     }

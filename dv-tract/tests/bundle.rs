@@ -1,7 +1,7 @@
 //! Bad bundles give distinct, named errors (never panics); good ones load from a folder, a
 //! tar, a tar.gz and bytes.
 
-use dv_tract::{Bundle, Error, Image, Options, Pipeline};
+use dv_tract::{Bundle, Error, Image, Options, Pipeline, Precision};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -230,4 +230,11 @@ fn retain_budget_is_the_room_left_under_the_peak() {
     // Absurd sizes saturate instead of overflowing.
     assert_eq!(room(usize::MAX, usize::MAX), 0);
     assert_eq!(p.memory_estimate(usize::MAX, usize::MAX), usize::MAX);
+    // int8 graphs hold more than the float estimate: never any room.
+    let int8 = Options {
+        precision: Precision::Int8,
+        ..Options::default()
+    };
+    let q = Pipeline::new(Bundle::load(shipped()).unwrap(), int8).unwrap();
+    assert_eq!(q.retain_budget(320, 240, peak), 0);
 }
