@@ -434,10 +434,14 @@ fn bench_reports_every_stage() {
         assert!(regress <= sampler_outside + 1e-3, "{r}");
         assert_eq!(r["passes"], default_preset().config().steps);
         assert!(r["peak_rss_mb"].as_f64().unwrap() > 1.0);
-        // By default a frame this small may keep its freed tensors: its estimate leaves
-        // almost all of the 150 MB peak.
+        // By default a frame this small may keep its freed tensors with float graphs (its
+        // estimate leaves almost all of the 150 MB peak), never with int8 ones.
         assert_eq!(r["retain"], "auto", "{r}");
-        assert!(r["retain_budget_mb"].as_u64().unwrap() > 100, "{r}");
+        let budget = r["retain_budget_mb"].as_u64().unwrap();
+        match r["precision"].as_str() {
+            Some("int8") => assert_eq!(budget, 0, "{r}"),
+            _ => assert!(budget > 100, "{r}"),
+        }
     }
     let fixed = bench(&["--precisions", "f32", "--retain", "0"]);
     assert_eq!(fixed[0]["retain_budget_mb"], 0, "{fixed:?}");
