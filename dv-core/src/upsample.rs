@@ -81,6 +81,68 @@ impl<'a> UpsampleHead<'a> {
         out: &mut [f32],
         scratch: &mut [f32],
     ) -> Result<(), Error> {
+        self.check(v, filter, &planes, out)?;
+        check_len(
+            "upsample phases",
+            phases.len(),
+            self.channels() * v.levels() * v.cells(),
+        )?;
+        check_len("upsample scratch", scratch.len(), Self::scratch_len(v, self.channels()))?;
+        // Phase level `j` of channel `p` starts at `p·(L/2)·(h/2)·(w/2) + j·(h/2)·(w/2)`.
+        let half_plane = v.cells() / 4;
+        let mut whole = Whole {
+            data: phases,
+            half_plane,
+            channel_stride: half_plane * v.levels() / 2,
+        };
+        self.levels(&mut whole, v, filter, planes, out, scratch)
+    }
+
+    /// f32s of scratch [`UpsampleHead::run_streamed`] needs: [`UpsampleHead::scratch_len`]'s
+    /// and one level of the phases (`8·C·(h/2)·(w/2)`).
+    pub fn streamed_scratch_len(v: &VolumeView<'_>, channels: usize) -> usize {
+        Self::scratch_len(v, channels) + 2 * channels * v.cells()
+    }
+
+    /// [`UpsampleHead::run`] with the phases made one level at a time, as the top needs them:
+    /// `phase_level(j, dst)` writes level `j` of every phase channel, `[8·C][h/2][w/2]`, into
+    /// `dst`. Each is asked for once per call, in increasing order (a level of the phases
+    /// feeds two consecutive full-resolution levels), so no more than one level of the phases
+    /// is ever held: at 640×480 that is 1.2 MB instead of the whole 29.5 MB. The values are
+    /// [`UpsampleHead::run`]'s, bit for bit, when `phase_level` writes the same phases.
+    pub fn run_streamed<F>(
+        &self,
+        mut phase_level: F,
+        v: &VolumeView<'_>,
+        filter: Option<&[f32]>,
+        planes: Range<usize>,
+        out: &mut [f32],
+        scratch: &mut [f32],
+    ) -> Result<(), Error>
+    where
+        F: FnMut(usize, &mut [f32]) -> Result<(), Error>,
+    {
+        let c = self.channels();
+        self.check(v, filter, &planes, out)?;
+        check_len("upsample scratch", scratch.len(), Self::streamed_scratch_len(v, c))?;
+        let (scratch, slot) = scratch.split_at_mut(Self::scratch_len(v, c));
+        let mut one = Streamed {
+            slot,
+            held: None,
+            make: &mut phase_level,
+            half_plane: v.cells() / 4,
+        };
+        self.levels(&mut one, v, filter, planes, out, scratch)
+    }
+
+    /// The shape checks both forms share.
+    fn check(
+        &self,
+        v: &VolumeView<'_>,
+        filter: Option<&[f32]>,
+        planes: &Range<usize>,
+        out: &[f32],
+    ) -> Result<(), Error> {
         let (levels, h, w) = (v.levels(), v.h(), v.w());
         if levels % 2 != 0 || h % 2 != 0 || w % 2 != 0 {
             return Err(Error::Dimensions("upsampled volume sides must be even"));
@@ -91,41 +153,58 @@ impl<'a> UpsampleHead<'a> {
         if planes.start > planes.end || planes.end > levels {
             return Err(Error::Dimensions("upsample planes outside the volume"));
         }
-        let c = self.channels();
-        check_len("upsample phases", phases.len(), c * levels * v.cells())?;
         if let Some(f) = filter {
             check_len("filter", f.len(), levels * v.cells())?;
         }
-        check_len("upsample output", out.len(), planes.len() * v.cells())?;
-        check_len("upsample scratch", scratch.len(), Self::scratch_len(v, c))?;
+        check_len("upsample output", out.len(), planes.len() * v.cells())
+    }
+
+    /// The ring walk over `planes`, each full-resolution level `l` made from level `l / 2`
+    /// of the phases as `phases` gives it.
+    fn levels<S: PhaseSource>(
+        &self,
+        phases: &mut S,
+        v: &VolumeView<'_>,
+        filter: Option<&[f32]>,
+        planes: Range<usize>,
+        out: &mut [f32],
+        scratch: &mut [f32],
+    ) -> Result<(), Error> {
+        let (levels, h, w) = (v.levels(), v.h(), v.w());
+        let c = self.channels();
         let plane = v.cells();
         let (ring, rest) = scratch.split_at_mut(c * RING * plane);
         let (skip_rows, volume_rows) = rest.split_at_mut(c * w);
-        let mut level = |l: Option<usize>, slot: usize, ring: &mut [f32]| match l {
-            Some(l) => level_any(Level {
-                top: *self,
-                phases,
-                v,
-                filter,
-                l,
-                ring,
-                slot,
-                skip_rows: &mut *skip_rows,
-                volume_rows: &mut *volume_rows,
-            }),
-            None => (0..c).for_each(|k| ring[(k * RING + slot) * plane..][..plane].fill(0.0)),
+        let mut level = |l: Option<usize>, slot: usize, ring: &mut [f32]| -> Result<(), Error> {
+            match l {
+                Some(l) => level_any(Level {
+                    top: *self,
+                    phases: phases.level(l / 2)?,
+                    v,
+                    filter,
+                    l,
+                    ring,
+                    slot,
+                    skip_rows: &mut *skip_rows,
+                    volume_rows: &mut *volume_rows,
+                }),
+                None => (0..c).for_each(|k| ring[(k * RING + slot) * plane..][..plane].fill(0.0)),
+            }
+            Ok(())
         };
         let inside = |l: usize| l.checked_sub(1).filter(|&l| l < levels);
         let first = planes.start;
         for (i, l) in planes.enumerate() {
             if i == 0 {
                 // Ring slots hold levels l − 1, l, l + 1 (zeros off the volume).
-                (0..RING).for_each(|s| level(inside(first + s), s, ring));
+                for s in 0..RING {
+                    level(inside(first + s), s, ring)?;
+                }
             } else {
                 for k in 0..c {
                     ring[k * RING * plane..][..RING * plane].copy_within(plane.., 0);
                 }
-                level(inside(l + 2), RING - 1, ring);
+                level(inside(l + 2), RING - 1, ring)?;
             }
             // The head over the three ring levels, output their middle one: its zero padding
             // in depth is the ring's zero slots at the volume's ends.
@@ -136,10 +215,63 @@ impl<'a> UpsampleHead<'a> {
     }
 }
 
+/// One level of the phases as the top reads it: phase channel `p`'s rows of that level start
+/// at `p·channel_stride + level_offset`.
+struct Phases<'a> {
+    data: &'a [f32],
+    channel_stride: usize,
+    level_offset: usize,
+}
+
+/// Where [`UpsampleHead::levels`] gets level `j` of the phases.
+trait PhaseSource {
+    fn level(&mut self, j: usize) -> Result<Phases<'_>, Error>;
+}
+
+/// All the phases in one buffer, `[8·C][L/2][h/2][w/2]`.
+struct Whole<'a> {
+    data: &'a [f32],
+    half_plane: usize,
+    channel_stride: usize,
+}
+
+impl PhaseSource for Whole<'_> {
+    fn level(&mut self, j: usize) -> Result<Phases<'_>, Error> {
+        Ok(Phases {
+            data: self.data,
+            channel_stride: self.channel_stride,
+            level_offset: j * self.half_plane,
+        })
+    }
+}
+
+/// One level of the phases at a time, `[8·C][h/2][w/2]` in `slot`, made on demand.
+struct Streamed<'a, F> {
+    slot: &'a mut [f32],
+    held: Option<usize>,
+    make: &'a mut F,
+    half_plane: usize,
+}
+
+impl<F: FnMut(usize, &mut [f32]) -> Result<(), Error>> PhaseSource for Streamed<'_, F> {
+    fn level(&mut self, j: usize) -> Result<Phases<'_>, Error> {
+        if self.held != Some(j) {
+            self.held = None; // a failed write leaves no level held
+            (self.make)(j, self.slot)?;
+            self.held = Some(j);
+        }
+        Ok(Phases {
+            data: self.slot,
+            channel_stride: self.half_plane,
+            level_offset: 0,
+        })
+    }
+}
+
 /// Feature level `l`, all channels, into ring `slot`, its lengths checked.
 struct Level<'a, 'v> {
     top: UpsampleHead<'a>,
-    phases: &'a [f32],
+    phases: Phases<'a>,
     v: &'a VolumeView<'v>,
     filter: Option<&'a [f32]>,
     l: usize,
@@ -171,16 +303,20 @@ fn level_rows(job: Level<'_, '_>) {
     } = job;
     let (h, w) = (v.h(), v.w());
     let plane = v.cells();
-    let half = (v.levels() / 2, h / 2, w / 2);
-    let half_volume = half.0 * half.1 * half.2;
+    let half_w = w / 2;
+    let Phases {
+        data: phases,
+        channel_stride,
+        level_offset,
+    } = phases;
     for y in 0..h {
         let at = l * plane + y * w;
         mix_row(&top.skip, v, filter, at, volume_rows, skip_rows, (w, 0));
         for (k, skip) in skip_rows.chunks_exact(w).enumerate() {
             let phase = 8 * k + 4 * (l % 2) + 2 * (y % 2);
-            let start = (l / 2 * half.1 + y / 2) * half.2;
-            let even = &phases[phase * half_volume + start..][..half.2];
-            let odd = &phases[(phase + 1) * half_volume + start..][..half.2];
+            let start = level_offset + y / 2 * half_w;
+            let even = &phases[phase * channel_stride + start..][..half_w];
+            let odd = &phases[(phase + 1) * channel_stride + start..][..half_w];
             let dst = &mut ring[(k * RING + slot) * plane + y * w..][..w];
             for (((d, s), &e), &o) in dst.chunks_exact_mut(2).zip(skip.chunks_exact(2)).zip(even).zip(odd) {
                 d[0] = (e + s[0].max(0.0)).max(0.0);
@@ -262,6 +398,84 @@ mod tests {
                 top.run(&phases, &v, f, l / 2 + 1..l, b, &mut scratch).unwrap();
                 assert_eq!(got, banded);
             }
+        }
+    }
+
+    #[test]
+    fn streamed_phases_give_the_same_bits_one_level_at_a_time() {
+        for &(ci, c, (l, h, w)) in &[(3, 2, (6, 4, 10)), (2, 1, (2, 2, 2)), (4, 3, (8, 6, 70))] {
+            let n = l * h * w;
+            let halves: Vec<f16> = lcg(1, ci * n).iter().map(|&x| f16::from_f32(x)).collect();
+            let filt = lcg(2, n);
+            let (sw, sb, hw, phases) = (lcg(3, c * ci), lcg(4, c), lcg(5, c * 27), lcg(6, c * n));
+            let top = UpsampleHead::new(Pointwise::new(&sw, &sb).unwrap(), Head::new(&hw, 0.125).unwrap()).unwrap();
+            let v = VolumeView::new(VolumeData::F16(&halves), ci, l, h, w).unwrap();
+            let mut scratch = vec![0.0f32; UpsampleHead::scratch_len(&v, c)];
+            let mut want = vec![0.0f32; n];
+            top.run(&phases, &v, Some(&filt), 0..l, &mut want, &mut scratch)
+                .unwrap();
+            // Level j of phase channel p is `phases[p][j]`: copied out as the callback's level.
+            let half_plane = n / 8;
+            let level_len = 8 * c * half_plane / (l / 2);
+            let copy = |j: usize, dst: &mut [f32]| {
+                assert_eq!(dst.len(), level_len);
+                for (p, d) in dst.chunks_exact_mut(level_len / (8 * c)).enumerate() {
+                    d.copy_from_slice(&phases[(p * (l / 2) + j) * d.len()..][..d.len()]);
+                }
+                Ok(())
+            };
+            let mut scratch = vec![0.0f32; UpsampleHead::streamed_scratch_len(&v, c)];
+            let bands = [0..l, 0..1, 1..l / 2 + 1, l / 2 + 1..l];
+            for band in bands {
+                let mut asked = Vec::new();
+                let mut got = vec![0.0f32; band.len() * n / l];
+                top.run_streamed(
+                    |j, dst| {
+                        asked.push(j);
+                        copy(j, dst)
+                    },
+                    &v,
+                    Some(&filt),
+                    band.clone(),
+                    &mut got,
+                    &mut scratch,
+                )
+                .unwrap();
+                assert_eq!(
+                    got,
+                    want[band.start * n / l..band.end * n / l],
+                    "{ci} {c} {:?} {band:?}",
+                    (l, h, w)
+                );
+                // Each level the band's ring reads (levels start − 1 ..= end), once, in order.
+                let lo = band.start.saturating_sub(1) / 2;
+                let hi = band.end.min(l - 1) / 2;
+                let levels: Vec<usize> = if band.is_empty() {
+                    Vec::new()
+                } else {
+                    (lo..=hi).collect()
+                };
+                assert_eq!(asked, levels, "{band:?}");
+            }
+            // A failing level stops the walk with its error.
+            let mut out = vec![0.0f32; n];
+            let failed = top.run_streamed(
+                |j, _| {
+                    if j == 0 {
+                        Err(Error::NonFinite("phases"))
+                    } else {
+                        Ok(())
+                    }
+                },
+                &v,
+                None,
+                0..l,
+                &mut out,
+                &mut scratch,
+            );
+            assert!(matches!(failed, Err(Error::NonFinite("phases"))));
+            let short = top.run_streamed(copy, &v, None, 0..l, &mut out, &mut scratch[1..]);
+            assert!(matches!(short, Err(Error::BufferSize { .. })));
         }
     }
 

@@ -111,7 +111,9 @@ pub struct Timings {
     pub passes: Vec<Duration>,
     /// All fused regressions of the frame (dv-core, on `threads` threads).
     pub regress: Duration,
-    /// All aggregator heads run in `dv_core::head` (part of `base` and `passes`).
+    /// All aggregator heads run in `dv_core::head`, with the peeled tops around them
+    /// (`dv_core::UpsampleHead`: the interleave, skip and ReLUs, and the phase convolutions
+    /// made level by level inside it); part of `base` and `passes`.
     pub head: Duration,
     /// All aggregator skip convolutions run in `dv_core::pointwise` (part of `base` and
     /// `passes`).
@@ -119,9 +121,10 @@ pub struct Timings {
     /// All aggregator first strided convolutions, and the stride-1 ones peeled with them, run
     /// in `dv_core::conv3d` (part of `base` and `passes`).
     pub down: Duration,
-    /// All aggregator phase convolutions and the 3×3×3 ones before them, run in
-    /// `dv_core::PhaseConv` and `dv_core::Winograd3d` (part of `base` and `passes`; not in
-    /// `head`).
+    /// All aggregator 3×3×3 convolutions before the peeled phase convolutions, run in
+    /// `dv_core::Winograd3d` (part of `base` and `passes`; not in `head`). The phase
+    /// convolutions themselves (`dv_core::PhaseConv`) run level by level inside the top, so
+    /// their time is in `head`.
     pub phases: Duration,
     /// The whole sampler (graph runs included).
     pub sampler: Duration,
@@ -220,10 +223,8 @@ struct Graphs<'p> {
     passes: Vec<Duration>,
     regress_time: Duration,
     head_time: Duration,
-    /// Time in the peeled phase convolutions (and the 3×3×3 one before them).
+    /// Time in the peeled 3×3×3 convolutions before the phase convolutions.
     phases_time: Duration,
-    /// The phases, reused by every pass of the frame.
-    phases: Vec<f32>,
     pointwise_time: Duration,
     down_time: Duration,
 }
@@ -373,52 +374,25 @@ impl Graphs<'_> {
         Ok(())
     }
 
-    /// The phases (`[1, 8·C, L/2, h/2, w/2]` `shape`) from the plan's output `x` through the
-    /// peeled 3×3×3 convolution and ReLU and the phase convolution, each in bands of output
-    /// channels (one per thread), into `self.phases`.
-    fn phases(&mut self, file: &str, p: &PeeledPhases, x: TValue, shape: &[usize]) -> Result<()> {
+    /// The input of the phase convolution: the plan's output `x` through the peeled 3×3×3
+    /// convolution and ReLU, in bands of output channels (one per thread). The phases
+    /// themselves are made level by level as the top reads them ([`Graphs::cost`]).
+    fn mid(file: &str, p: &PeeledPhases, x: TValue, threads: usize) -> Result<Vec<f32>> {
         let &[_, c, l, h, w] = &p.input[..] else {
             return Err(dv_core::Error::Dimensions("a peeled 3-D layer's input is 5-D").into());
         };
         let mid = p.mid.conv()?;
-        let mid_shape = [1, mid.outputs(), l, h, w];
-        // The phases are reused from pass to pass, never cleared (every value is written): a
-        // fresh 29.5 MB output cost a page fault per 4 kB and a zeroing each pass.
-        let mut phases = reuse(std::mem::take(&mut self.phases), shape.iter().product(), false);
-        let mut y = vec![0.0f32; mid_shape.iter().product()];
-        // Both in bands of output channels, written in place: bands of levels need buffers
-        // of their own (7.4 and 29.5 MB at 640×480, on top of the frame's peak); a channel
-        // band re-reads the whole f32 input (and, in `Winograd3d`, transforms it again).
-        let mut done = graph::output_f32(file, &x, &p.input).and_then(|x| {
-            let x = VolumeView::new(VolumeData::F32(x), c, l, h, w)?;
-            let per_output = y.len() / mid.outputs().max(1);
-            Ok(in_bands(
-                self.threads,
-                &mut y,
-                per_output,
-                mid.scratch_len(&x),
-                |ch, out, sc| mid.run_levels(&x, None, true, (ch, 0..l), out, sc),
-            )?)
-        });
-        drop(x); // the plan's output, not needed past here
-        if done.is_ok() {
-            let k = p.phase_conv()?;
-            let y = VolumeView::new(VolumeData::F32(&y), mid.outputs(), l, h, w)?;
-            let per_output = phases.len() / k.outputs().max(1);
-            done = in_bands(
-                self.threads,
-                &mut phases,
-                per_output,
-                k.scratch_len(&y),
-                |ch, out, sc| k.run_levels(&y, (ch, 0..l), out, sc),
-            )
-            .map_err(Error::from);
-        }
-        // Only the phases stay for the next pass: the 3×3×3 conv's output (`y`) is freed
-        // here, so it does not add to the frame's memory peak outside this call (two threads
-        // went over 150 MB with it kept).
-        self.phases = phases;
-        done
+        let mut y = vec![0.0f32; mid.outputs() * l * h * w];
+        // In bands of output channels, written in place: bands of levels need buffers of their
+        // own; a channel band re-reads the whole f32 input (and, in `Winograd3d`, transforms
+        // it again).
+        let x = graph::output_f32(file, &x, &p.input)?;
+        let x = VolumeView::new(VolumeData::F32(x), c, l, h, w)?;
+        let per_output = y.len() / mid.outputs().max(1);
+        in_bands(threads, &mut y, per_output, mid.scratch_len(&x), |ch, out, sc| {
+            mid.run_levels(&x, None, true, (ch, 0..l), out, sc)
+        })?;
+        Ok(y)
     }
 
     /// The cost from a graph's output: the output itself, or the features its peeled head
@@ -452,27 +426,45 @@ impl Graphs<'_> {
                 })
             }
             Some(tail) => {
-                let phases = match &tail.phase_convs {
-                    None => graph::output_f32(file, &out[0], &tail.phases)?,
+                let top = dv_core::UpsampleHead::new(tail.skip.pointwise()?, head)?;
+                let (v, w) = vw;
+                let filter = if tail.skip.filtered { w } else { None };
+                match &tail.phase_convs {
+                    None => {
+                        let phases = graph::output_f32(file, &out[0], &tail.phases)?;
+                        let scratch = dv_core::UpsampleHead::scratch_len(v, top.channels());
+                        in_bands(self.threads, cost, plane, scratch, |planes, c, s| {
+                            top.run(phases, v, filter, planes, c, s)
+                        })
+                    }
                     Some(p) => {
                         let t1 = Instant::now();
                         let x = out
                             .into_iter()
                             .next()
                             .ok_or_else(|| Error::Input(format!("{file}: no output")))?;
-                        self.phases(file, p, x, &tail.phases)?;
+                        let y = Self::mid(file, p, x, self.threads)?;
                         phases_time = t1.elapsed();
                         self.phases_time += phases_time;
-                        &self.phases
+                        // The phases are made one level at a time inside each band of cost
+                        // levels (a band also makes the one level its neighbour shares), so
+                        // no pass holds the whole `[8·C, L/2, h/2, w/2]` buffer (29.5 MB at
+                        // 640×480, 88 MB at 1280×720).
+                        let &[_, _, l, h, w] = &p.input[..] else {
+                            return Err(dv_core::Error::Dimensions("a peeled 3-D layer's input is 5-D").into());
+                        };
+                        let k = p.phase_conv()?;
+                        let y = VolumeView::new(VolumeData::F32(&y), p.mid.conv()?.outputs(), l, h, w)?;
+                        let top_len = dv_core::UpsampleHead::streamed_scratch_len(v, top.channels());
+                        let scratch = top_len + k.scratch_len(&y);
+                        in_bands(self.threads, cost, plane, scratch, |planes, c, s| {
+                            let (s, conv) = s.split_at_mut(top_len);
+                            let level =
+                                |j: usize, dst: &mut [f32]| k.run_levels(&y, (0..k.outputs(), j..j + 1), dst, conv);
+                            top.run_streamed(level, v, filter, planes, c, s)
+                        })
                     }
-                };
-                let top = dv_core::UpsampleHead::new(tail.skip.pointwise()?, head)?;
-                let (v, w) = vw;
-                let filter = if tail.skip.filtered { w } else { None };
-                let scratch = dv_core::UpsampleHead::scratch_len(v, top.channels());
-                in_bands(self.threads, cost, plane, scratch, |planes, c, s| {
-                    top.run(phases, v, filter, planes, c, s)
-                })
+                }
             }
         };
         self.head_time += t0.elapsed() - phases_time;
@@ -1085,7 +1077,6 @@ impl Pipeline {
             regress_time: Duration::ZERO,
             head_time: Duration::ZERO,
             phases_time: Duration::ZERO,
-            phases: Vec::new(),
             pointwise_time: Duration::ZERO,
             down_time: Duration::ZERO,
         }
