@@ -14,8 +14,11 @@ use std::time::Duration;
 /// `dv bench`.
 #[derive(clap::Args, Debug)]
 #[command(after_help = "Examples:
-  dv bench --size 640x480
-  dv bench --size 320x240 --runs 5 --precision f32,int8 --threads 1,2 --json
+  dv bench --size 640x480                       f32 and int8, one thread each
+  dv bench --size 640x480 --threads 2           f32 and int8, two threads
+  dv bench --size 320x240 --runs 5 --precisions f32,int8 --thread-counts 1,2 --json
+
+`--precision P` and `--threads N` bench that one setting; the plural options take lists.
 
 The pair is synthetic (seeded noise texture, 24 px shift), so timings do not depend on files.
 f16 is left out by default on x86: tract has no f16 kernels there and emulates them very slowly.
@@ -27,11 +30,12 @@ pub struct BenchArgs {
     /// Timed frames per setting (after one untimed frame that plans)
     #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=1000))]
     pub runs: u32,
-    /// Precisions, comma-separated [default: f32,int8 (and f16 on aarch64)]
+    /// Precisions, comma-separated [default: `--precision` when given, else f32,int8 (and
+    /// f16 on aarch64)]
     #[arg(long = "precisions", value_delimiter = ',', value_parser = run::parse_precision)]
     pub precisions: Vec<Precision>,
-    /// Thread counts, comma-separated
-    #[arg(long = "thread-counts", value_delimiter = ',', default_value = "1")]
+    /// Thread counts, comma-separated [default: `--threads`]
+    #[arg(long = "thread-counts", value_delimiter = ',', value_parser = clap::value_parser!(u16).range(1..=256))]
     pub thread_counts: Vec<u16>,
     /// Print JSON instead of the table
     #[arg(long)]
@@ -41,6 +45,41 @@ pub struct BenchArgs {
     pub child: bool,
     #[command(flatten)]
     pub model: ModelArgs,
+    /// Whether `--precision` was on the command line (set by `main` from clap's matches).
+    #[arg(skip)]
+    pub precision_given: bool,
+    /// Whether `--threads` was on the command line (set by `main`).
+    #[arg(skip)]
+    pub threads_given: bool,
+}
+
+impl BenchArgs {
+    /// The settings to run: each list option, else its one-setting form when given, else
+    /// the default. A list and its one-setting form together are refused (which one was
+    /// meant?).
+    fn settings(&self) -> Result<(Vec<Precision>, Vec<u16>)> {
+        if self.precision_given && !self.precisions.is_empty() {
+            bail!("give --precision P (one) or --precisions P,Q (a list), not both");
+        }
+        if self.threads_given && !self.thread_counts.is_empty() {
+            bail!("give --threads N (one) or --thread-counts N,M (a list), not both");
+        }
+        let precisions = if !self.precisions.is_empty() {
+            self.precisions.clone()
+        } else if self.precision_given {
+            vec![self.model.precision]
+        } else if cfg!(target_arch = "aarch64") {
+            vec![Precision::F32, Precision::F16, Precision::Int8]
+        } else {
+            vec![Precision::F32, Precision::Int8]
+        };
+        let threads = if self.thread_counts.is_empty() {
+            vec![self.model.threads]
+        } else {
+            self.thread_counts.clone()
+        };
+        Ok((precisions, threads))
+    }
 }
 
 /// A textured pair: right = left shifted 24 px (edge-extended), so the matching is real work.
@@ -131,13 +170,7 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
     if a.child {
         return child(&a);
     }
-    let mut precisions = a.precisions.clone();
-    if precisions.is_empty() {
-        precisions = vec![Precision::F32, Precision::Int8];
-        if cfg!(target_arch = "aarch64") {
-            precisions.insert(1, Precision::F16);
-        }
-    }
+    let (precisions, thread_counts) = a.settings()?;
     let exe = std::env::current_exe().context("cannot find the dv executable")?;
     let mut rows = Vec::new();
     let mut failed = 0;
@@ -157,7 +190,7 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
         );
     }
     for &prec in &precisions {
-        for &t in &a.thread_counts {
+        for &t in &thread_counts {
             let mut cmd = std::process::Command::new(&exe);
             cmd.args(["bench", "--child", "--size", &format!("{}x{}", a.size.0, a.size.1)]);
             cmd.args([

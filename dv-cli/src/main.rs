@@ -10,7 +10,7 @@ mod io;
 mod model;
 mod run;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use std::process::ExitCode;
 
 /// Freed blocks kept for the next frame's identical tensors (dv_tract::alloc): none until a
@@ -101,12 +101,22 @@ fn quiet_on_broken_pipe() {
 
 fn main() -> ExitCode {
     quiet_on_broken_pipe();
-    let cli = Cli::parse();
+    let matches = Cli::command().get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     let result = match cli.command {
         Command::Infer(a) => infer::infer(a),
         Command::Demo(a) => infer::demo(a),
         Command::Eval(a) => eval::eval(a),
-        Command::Bench(a) => bench::bench(a),
+        Command::Bench(mut a) => {
+            // `dv bench --threads 2` means two threads, not the list's default.
+            let given = |id: &str| {
+                matches.subcommand_matches("bench").and_then(|m| m.value_source(id))
+                    == Some(clap::parser::ValueSource::CommandLine)
+            };
+            a.precision_given = given("precision");
+            a.threads_given = given("threads");
+            bench::bench(a)
+        }
         Command::Model(c) => model::model(c),
     };
     match result {

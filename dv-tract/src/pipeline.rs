@@ -862,7 +862,7 @@ impl Pipeline {
     /// [`RESIDENT_BASE`], 0 when those leave no room. Retained blocks are resident, so the peak
     /// is at most the lean one plus the budget, and the estimate is above the lean peak's
     /// frame-sized part (at 640×480 the estimate is 197 MB and the whole process peaks at
-    /// ~135 MB, at 320×240 49 MB and ~57 MB): a small frame gets its tensors reused without
+    /// ~108 MB, at 320×240 49 MB and ~57 MB): a small frame gets its tensors reused without
     /// page faults (~17 % faster at 320×240), a 640×480 one (no room under 150 MB) runs lean.
     /// Always 0 with [`Precision::Int8`]: the estimate is for float graphs, and tract runs the
     /// int8 graphs' quantize-dequantize pairs in float with several times their memory

@@ -445,6 +445,18 @@ fn bench_reports_every_stage() {
     }
     let fixed = bench(&["--precisions", "f32", "--retain", "0"]);
     assert_eq!(fixed[0]["retain_budget_mb"], 0, "{fixed:?}");
+    // The one-setting options bench that setting (they were once ignored for the lists'
+    // defaults: `--threads 2` ran one thread).
+    let one = bench(&["--threads", "2", "--precision", "f32"]);
+    assert_eq!(one.len(), 1, "{one:?}");
+    assert_eq!(
+        (&one[0]["threads"], &one[0]["precision"]),
+        (&2.into(), &"f32".into()),
+        "{one:?}"
+    );
+    let lists = bench(&["--thread-counts", "1,2", "--precisions", "f32"]);
+    let threads: Vec<_> = lists.iter().map(|r| r["threads"].as_u64()).collect();
+    assert_eq!(threads, [Some(1), Some(2)], "{lists:?}");
 }
 
 /// Runs a bad command line: it must fail with a clear one-line message, no panic, and leave
@@ -549,6 +561,8 @@ fn bad_input_fails_cleanly() {
         (vec!["eval", "--format", "synthetic", "/no/such/dir"], "not a folder"),
         (vec!["bench", "--size", "5x5"], "16 to 8192"),
         (vec!["bench", "--retain", "lots"], "neither `auto`"),
+        (vec!["bench", "--threads", "2", "--thread-counts", "1"], "not both"),
+        (vec!["bench", "--precision", "f32", "--precisions", "int8"], "not both"),
         (vec!["model", "check", "/no/such/bundle"], "cannot read"),
     ];
     assert!(cases.len() >= 15);
