@@ -14,14 +14,16 @@ use std::time::Duration;
 /// `dv bench`.
 #[derive(clap::Args, Debug)]
 #[command(after_help = "Examples:
-  dv bench --size 640x480                       f32 and int8, one thread each
-  dv bench --size 640x480 --threads 2           f32 and int8, two threads
+  dv bench --size 640x480                       one thread (f32; on aarch64 also f16, int8)
+  dv bench --size 640x480 --threads 2           two threads
   dv bench --size 320x240 --runs 5 --precisions f32,int8 --thread-counts 1,2 --json
 
 `--precision P` and `--threads N` bench that one setting; the plural options take lists.
 
 The pair is synthetic (seeded noise texture, 24 px shift), so timings do not depend on files.
-f16 is left out by default on x86: tract has no f16 kernels there and emulates them very slowly.
+f16 and int8 are left out by default on x86: tract has no f16 kernels there and emulates them
+very slowly, and runs the int8 graphs' quantisers in float, ~70x slower than f32 (a 640x480
+int8 frame takes over a minute).
 Peak RSS is the child process's VmHWM (Linux).")]
 pub struct BenchArgs {
     /// Frame size WIDTHxHEIGHT
@@ -30,8 +32,8 @@ pub struct BenchArgs {
     /// Timed frames per setting (after one untimed frame that plans)
     #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=1000))]
     pub runs: u32,
-    /// Precisions, comma-separated [default: `--precision` when given, else f32,int8 (and
-    /// f16 on aarch64)]
+    /// Precisions, comma-separated [default: `--precision` when given, else f32 (f32,f16,int8
+    /// on aarch64)]
     #[arg(long = "precisions", value_delimiter = ',', value_parser = run::parse_precision)]
     pub precisions: Vec<Precision>,
     /// Thread counts, comma-separated [default: `--threads`]
@@ -69,9 +71,10 @@ impl BenchArgs {
         } else if self.precision_given {
             vec![self.model.precision]
         } else if cfg!(target_arch = "aarch64") {
+            // Where f16 and int8 have native kernels (FP16 and dot-product cores).
             vec![Precision::F32, Precision::F16, Precision::Int8]
         } else {
-            vec![Precision::F32, Precision::Int8]
+            vec![Precision::F32]
         };
         let threads = if self.thread_counts.is_empty() {
             vec![self.model.threads]
