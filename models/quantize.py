@@ -1,6 +1,9 @@
 """int8 variants of a bundle's graphs: static QOperator quantisation of the convolutions only
 (``QLinearConv``; no ``QLinearAdd``, which tract does not run), per-channel weights,
-calibrated on validation scenes. Writes ``*.int8.onnx`` next to the float graphs and reports
+calibrated on validation scenes. A convolution with one output channel that makes a graph
+output (the aggregators' head) stays in float: as int8 it is a one-row matrix product on
+tract's 8-row kernels behind an im2col of 27·C rows, 37 % of an int8 pass at 320×240
+(dv-tract/README.md), and in float ``dv-tract`` runs it in ``dv-core`` as it does for f32. Writes ``*.int8.onnx`` next to the float graphs and reports
 each graph's output error against the float graph in onnxruntime.
 
     python -m models.quantize --bundle models/bundle --ckpt models/runs/ref/dv.pt
@@ -47,6 +50,22 @@ def calibration(m: Model, count: int, height: int, width: int) -> dict[str, list
     return feeds
 
 
+def float_heads(path: str) -> list[str]:
+    """Names of the convolutions with one output channel whose output is a graph output."""
+    import onnx
+    from onnx import numpy_helper
+
+    g = onnx.load(path).graph
+    weights = {t.name: t for t in g.initializer}
+    outputs = {o.name for o in g.output}
+    heads = []
+    for n in g.node:
+        w = weights.get(n.input[1]) if n.op_type == "Conv" and len(n.input) > 1 else None
+        if w is not None and n.output[0] in outputs and numpy_helper.to_array(w).shape[0] == 1:
+            heads.append(n.name)
+    return heads
+
+
 def main() -> None:
     """Command line (see module docs)."""
     import onnxruntime as ort
@@ -68,7 +87,7 @@ def main() -> None:
         quant_pre_process(src, pre, skip_symbolic_shape=True)
         quantize_static(pre, dst, _Reader(fs[:-1]), quant_format=QuantFormat.QOperator, op_types_to_quantize=["Conv"],
                         per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=CalibrationMethod.MinMax)
+                        calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=float_heads(pre))
         ref = ort.InferenceSession(src, providers=["CPUExecutionProvider"]).run(None, fs[-1])
         got = ort.InferenceSession(dst, providers=["CPUExecutionProvider"]).run(None, fs[-1])
         os.remove(pre)

@@ -63,7 +63,9 @@ fn main() -> TractResult<()> {
         }
     };
     let (ch, levels) = (16, 48);
-    let mut m = tract_onnx::onnx().model_for_path(file)?;
+    // As the pipeline loads them: the int8 graphs' `value_info` has a symbolic batch axis
+    // that contradicts batch 1.
+    let mut m = tract_onnx::onnx().with_ignore_value_info(true).model_for_path(file)?;
     let mut feeds = tvec![];
     for i in 0..m.input_outlets()?.len() {
         let name = m.node(m.input_outlets()?[i].node).name.clone();
@@ -96,12 +98,22 @@ fn main() -> TractResult<()> {
         let t0 = std::time::Instant::now();
         let out = tract_onnx::tract_core::plan::eval(ctx, st, node, inputs);
         let ms = t0.elapsed().as_secs_f64() * 1e3;
+        // The op's own description (for a matrix product: the kernel tract picked).
+        let info = node.op.info().unwrap_or_default().join("; ");
         rows.push((
             PEAK.load(Relaxed),
             LIVE.load(Relaxed),
             ms,
             node.name.clone(),
-            node.op.name().to_string(),
+            format!(
+                "{}{}",
+                node.op.name(),
+                if info.is_empty() {
+                    String::new()
+                } else {
+                    format!(": {info}")
+                }
+            ),
         ));
         out
     })?;
@@ -123,6 +135,19 @@ fn main() -> TractResult<()> {
     println!("{:>9}  layer, in run order", "ms");
     for (layer, ms) in &layers {
         println!("{ms:>9.1}  {layer}");
+    }
+    // Time by op kind (where an int8 or f16 plan spends its time, whatever the layer).
+    let mut ops: Vec<(String, f64, usize)> = vec![];
+    for r in &rows {
+        match ops.iter_mut().find(|o| o.0 == r.4) {
+            Some(o) => (o.1, o.2) = (o.1 + r.2, o.2 + 1),
+            None => ops.push((r.4.clone(), r.2, 1)),
+        }
+    }
+    ops.sort_by(|a, b| b.1.total_cmp(&a.1));
+    println!("{:>9} {:>5}  op, by time", "ms", "nodes");
+    for (op, ms, n) in &ops {
+        println!("{ms:>9.1} {n:>5}  {op}");
     }
     for by_time in [false, true] {
         let what = if by_time { "time" } else { "peak" };

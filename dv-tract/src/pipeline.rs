@@ -866,7 +866,7 @@ impl Pipeline {
     /// page faults (~17 % faster at 320×240), a 640×480 one (no room under 150 MB) runs lean.
     /// Always 0 with [`Precision::Int8`]: the estimate is for float graphs, and tract runs the
     /// int8 graphs' quantize-dequantize pairs in float with several times their memory
-    /// (a 320×240 frame peaks at ~156 MB lean).
+    /// (a 320×240 frame peaks at ~83 MB lean, ~150 MB with its int8 head before session 18).
     pub fn retain_budget(&self, width: usize, height: usize, peak: usize) -> usize {
         if self.options.precision == Precision::Int8 {
             return 0;

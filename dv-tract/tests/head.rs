@@ -1,7 +1,8 @@
 //! The aggregators' last convolution runs in `dv_core::head` when a plan ends in one (the
-//! shipped bundle's f32 and f16 plans), and their convolutions of the volume (1×1×1 and
-//! stride-2 3×3×3) in `dv_core::pointwise` and `dv_core::conv3d` when they are f32 ones (f32
-//! plans); in tract otherwise (the int8 graphs' layers are quantised) or when asked to
+//! shipped bundle's f32, f16 and int8 plans: the int8 graphs keep their one-channel head in
+//! float, `models/quantize.py`), and their convolutions of the volume (1×1×1 and stride-2
+//! 3×3×3) in `dv_core::pointwise` and `dv_core::conv3d` when they are f32 ones (f32 plans); in
+//! tract otherwise (the int8 graphs' other layers are quantised) or when asked to
 //! (`Options::layers_in_graph`). Both ways give the same disparity within rounding.
 
 use dv_tract::dv_core::Preset;
@@ -63,10 +64,17 @@ fn f32_and_f16_plans_run_the_head_in_dv_core_f32_ones_the_volume_convs_too() {
 }
 
 #[test]
-fn int8_plans_keep_their_quantised_layers() {
-    let t = frame(Precision::Int8, false).timings;
+fn int8_plans_run_their_float_head_in_dv_core_and_keep_their_quantised_layers() {
+    let (peeled, kept) = (frame(Precision::Int8, false), frame(Precision::Int8, true));
+    let t = &peeled.timings;
+    assert!(t.head > Duration::ZERO, "int8: float head not peeled");
     assert_eq!(
-        (t.head, t.pointwise, t.down),
-        (Duration::ZERO, Duration::ZERO, Duration::ZERO)
+        (t.pointwise, t.down),
+        (Duration::ZERO, Duration::ZERO),
+        "int8: quantised convs peeled"
     );
+    assert_eq!(kept.timings.head, Duration::ZERO, "int8: head peeled when kept");
+    // The same f32 head in tract or in dv-core: the same sums in another order.
+    let d = mean_abs_diff(&peeled.disparity, &kept.disparity);
+    assert!(d < 1e-3, "int8: mean |Δ| {d} px");
 }
