@@ -95,6 +95,34 @@ impl Pcg32 {
         }
     }
 
+    /// Skips `delta` outputs: the state `delta` calls of [`Pcg32::next_u32`] would leave, in
+    /// O(log `delta`) steps. The LCG `s ← M·s + I` applied `n` times is `s ← Mⁿ·s + Iₙ`, and the
+    /// pair `(Mⁿ, Iₙ)` composes, so it is built by squaring as a power is (Brown, "Random
+    /// number generation with arbitrary strides", 1994). Lets a fill be split into bands that
+    /// run at once, each from its own first draw.
+    pub fn advance(&mut self, delta: u64) {
+        let (mut mult, mut plus) = (1u64, 0u64); // the identity step
+        let (mut step_mult, mut step_plus) = (MULTIPLIER, INCREMENT); // 2ᵏ steps
+        let mut d = delta;
+        while d > 0 {
+            if d & 1 == 1 {
+                mult = mult.wrapping_mul(step_mult);
+                plus = plus.wrapping_mul(step_mult).wrapping_add(step_plus);
+            }
+            step_plus = step_mult.wrapping_add(1).wrapping_mul(step_plus);
+            step_mult = step_mult.wrapping_mul(step_mult);
+            d >>= 1;
+        }
+        self.state = mult.wrapping_mul(self.state).wrapping_add(plus);
+    }
+
+    /// Draws (32-bit outputs) a [`NoiseSource::fill_gaussian`] of `n` values takes: one per
+    /// value, rounded up to whole pairs. Values `2p` and `2p + 1` come from draws `2p` and
+    /// `2p + 1`, so a fill split at even offsets gives the same values.
+    pub const fn gaussian_draws(n: usize) -> u64 {
+        (n.div_ceil(2) * 2) as u64
+    }
+
     /// A pair of independent standard normals (Box–Muller on two uniforms in `(0, 1]`, `[0, 1)`):
     /// `(r·cos 2πu₂, r·sin 2πu₂)`, `r = sqrt(−2 ln u₁)`.
     #[inline]

@@ -98,3 +98,44 @@ fn four_lane_stream_is_the_serial_stream() {
     a.fill_uniform(&mut u).unwrap();
     assert!(u.iter().all(|&v| v.to_bits() == b.uniform().to_bits()));
 }
+
+#[test]
+fn advance_skips_exactly_as_many_draws() {
+    for &(seed, delta) in &[(0u64, 0u64), (1, 1), (7, 2), (42, 255), (9, 1000), (3, 65_537)] {
+        let mut stepped = Pcg32::new(seed);
+        for _ in 0..delta {
+            stepped.next_u32();
+        }
+        let mut jumped = Pcg32::new(seed);
+        jumped.advance(delta);
+        let next: Vec<u32> = (0..8).map(|_| stepped.next_u32()).collect();
+        let got: Vec<u32> = (0..8).map(|_| jumped.next_u32()).collect();
+        assert_eq!(got, next, "seed {seed}, delta {delta}");
+    }
+    // A full period (2⁶⁴ draws) comes back to the same state.
+    let mut g = Pcg32::new(5);
+    let first = g.clone().next_u32();
+    g.advance(u64::MAX);
+    g.next_u32();
+    assert_eq!(g.next_u32(), first);
+}
+
+#[test]
+fn a_gaussian_fill_split_at_even_offsets_gives_the_same_values() {
+    // As `dv-tract` splits a fill into bands: each band's generator advanced to its first draw.
+    let n = 10_001;
+    let mut whole = vec![0.0f32; n];
+    let mut g = Pcg32::new(11);
+    g.fill_gaussian(&mut whole).unwrap();
+    let mut banded = vec![0.0f32; n];
+    for start in (0..n).step_by(2_500) {
+        let mut b = Pcg32::new(11);
+        b.advance(start as u64);
+        let end = (start + 2_500).min(n);
+        b.fill_gaussian(&mut banded[start..end]).unwrap();
+    }
+    assert_eq!(banded, whole);
+    let mut after = Pcg32::new(11);
+    after.advance(Pcg32::gaussian_draws(n));
+    assert_eq!(after.next_u32(), g.next_u32(), "the whole fill's draws");
+}

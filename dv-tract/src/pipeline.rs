@@ -757,6 +757,66 @@ fn tensor_of(shape: &[usize], fill: impl FnOnce(&mut [f32]) -> Result<()>) -> Re
     Ok(t)
 }
 
+/// The seeded noise of [`Pipeline::run`]: a [`Pcg32`] whose large fills run in one band per
+/// thread, each band's generator advanced to its own first draw ([`Pcg32::advance`]). The
+/// values are those of one fill, bit for bit, whatever the thread count; a frame's five
+/// full-volume draws (~2.4 ms each at 640×480) are otherwise serial work outside the graphs.
+struct BandedNoise {
+    rng: Pcg32,
+    threads: usize,
+}
+
+/// Values below which a fill stays on the calling thread (a thread costs ~tens of µs).
+const NOISE_BAND_MIN: usize = 1 << 16;
+
+impl BandedNoise {
+    /// `fill(generator, band)` over `out` in bands starting at multiples of `align` values,
+    /// band `i`'s generator advanced by its offset (one draw per value before it); then the
+    /// generator moves past the `draws` the whole fill took.
+    fn banded(
+        &mut self,
+        out: &mut [f32],
+        align: usize,
+        draws: u64,
+        fill: impl Fn(&mut Pcg32, &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
+    ) -> std::result::Result<(), dv_core::Error> {
+        let bands = self.threads.clamp(1, out.len().div_ceil(NOISE_BAND_MIN).max(1));
+        if bands == 1 {
+            return fill(&mut self.rng, out);
+        }
+        let per = out.len().div_ceil(bands).next_multiple_of(align);
+        let rng = &self.rng;
+        let fill = &fill;
+        std::thread::scope(|s| {
+            let jobs: Vec<_> = out
+                .chunks_mut(per)
+                .enumerate()
+                .map(|(i, band)| {
+                    let mut g = rng.clone();
+                    g.advance((i * per) as u64);
+                    s.spawn(move || fill(&mut g, band))
+                })
+                .collect();
+            join_bands(jobs).map(drop)
+        })?;
+        self.rng.advance(draws);
+        Ok(())
+    }
+}
+
+impl NoiseSource for BandedNoise {
+    fn fill_gaussian(&mut self, out: &mut [f32]) -> std::result::Result<(), dv_core::Error> {
+        // Values 2p and 2p + 1 come from draws 2p and 2p + 1: bands start at even offsets.
+        let draws = Pcg32::gaussian_draws(out.len());
+        self.banded(out, 2, draws, |g, band| g.fill_gaussian(band))
+    }
+
+    fn fill_uniform(&mut self, out: &mut [f32]) -> std::result::Result<(), dv_core::Error> {
+        let draws = out.len() as u64;
+        self.banded(out, 1, draws, |g, band| g.fill_uniform(band))
+    }
+}
+
 /// Waits for every band of a `dv-core` kernel split across threads and returns their results
 /// in order; the first error wins. A panic in a band is a bug in dv-core: it is passed on
 /// rather than hidden.
@@ -1084,7 +1144,11 @@ impl Pipeline {
 
     /// One frame with the seeded PCG32 noise.
     pub fn run(&mut self, left: &Image<'_>, right: &Image<'_>, config: &Config, seed: u64) -> Result<Output> {
-        self.run_with_noise(left, right, config, &mut Pcg32::new(seed))
+        let mut noise = BandedNoise {
+            rng: Pcg32::new(seed),
+            threads: self.options.threads,
+        };
+        self.run_with_noise(left, right, config, &mut noise)
     }
 
     /// Checks the pair, plans, pads, normalises, encodes and builds the f16 volume.
@@ -1291,5 +1355,45 @@ impl Front {
             out.extend_from_slice(&full[y * self.pw..y * self.pw + w0]);
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn banded_noise_gives_one_fills_values_on_any_thread_count() {
+        // Large and odd lengths, both kinds interleaved: the same values and the same state
+        // after as the plain generator's.
+        let lens = [300_001, 5, 2 * NOISE_BAND_MIN + 2, 70_000];
+        let mut want = Vec::new();
+        let mut plain = Pcg32::new(3);
+        for (i, &n) in lens.iter().enumerate() {
+            let mut v = vec![0.0f32; n];
+            if i % 2 == 0 {
+                plain.fill_gaussian(&mut v).unwrap();
+            } else {
+                plain.fill_uniform(&mut v).unwrap();
+            }
+            want.push(v);
+        }
+        let next = plain.next_u32();
+        for threads in 1..=4 {
+            let mut noise = BandedNoise {
+                rng: Pcg32::new(3),
+                threads,
+            };
+            for (i, (&n, w)) in lens.iter().zip(&want).enumerate() {
+                let mut v = vec![0.0f32; n];
+                if i % 2 == 0 {
+                    noise.fill_gaussian(&mut v).unwrap();
+                } else {
+                    noise.fill_uniform(&mut v).unwrap();
+                }
+                assert!(v == *w, "{threads} threads, fill {i}");
+            }
+            assert_eq!(noise.rng.next_u32(), next, "{threads} threads: the state after");
+        }
     }
 }
