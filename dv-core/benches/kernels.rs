@@ -7,7 +7,7 @@ use dv_core::ddim::{EpsCoef, StepCoef};
 use dv_core::volume::{build, Features, Recipe};
 use dv_core::{
     filter, regress, twohot, Conv2d, Conv3d, Grid, Head, Map, NoiseSource, Pcg32, PhaseConv, Pixels, Pointwise,
-    Schedule, VolumeData, VolumeView, Winograd, Winograd3d,
+    Schedule, UpsampleHead, VolumeData, VolumeView, Winograd, Winograd3d,
 };
 use half::f16;
 use std::hint::black_box;
@@ -78,6 +78,25 @@ fn kernels(c: &mut Criterion) {
         b.iter(|| {
             mix.run(black_box(&view), Some(&w_filter), 0..8, &mut mixed, &mut scratch)
                 .unwrap()
+        })
+    });
+
+    // The reference aggregators' fused top: the 64 phases (8 channels × 8 parities) at half
+    // resolution interleaved, plus the skip above, ReLUs and the head, every level.
+    let phases = rand(8 * L * cells);
+    let top = UpsampleHead::new(mix, head).unwrap();
+    let mut top_scratch = vec![0.0; UpsampleHead::scratch_len(&view, 8)];
+    g.bench_function("upsample_head_c8", |b| {
+        b.iter(|| {
+            top.run(
+                black_box(&phases),
+                &view,
+                Some(&w_filter),
+                0..L,
+                &mut head_out,
+                &mut top_scratch,
+            )
+            .unwrap()
         })
     });
 
