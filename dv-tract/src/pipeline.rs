@@ -376,8 +376,9 @@ impl Graphs<'_> {
 
     /// The input of the phase convolution: the plan's output `x` through the peeled 3×3×3
     /// convolution and ReLU, in bands of output channels (one per thread). The phases
-    /// themselves are made level by level as the top reads them ([`Graphs::cost`]).
-    fn mid(file: &str, p: &PeeledPhases, x: TValue, threads: usize) -> Result<Vec<f32>> {
+    /// themselves are made level by level as the top reads them ([`Graphs::cost`]). Returns
+    /// the output and its `(channels, levels, rows, cols)`.
+    fn mid(file: &str, p: &PeeledPhases, x: TValue, threads: usize) -> Result<(Vec<f32>, [usize; 4])> {
         let &[_, c, l, h, w] = &p.input[..] else {
             return Err(dv_core::Error::Dimensions("a peeled 3-D layer's input is 5-D").into());
         };
@@ -392,7 +393,7 @@ impl Graphs<'_> {
         in_bands(threads, &mut y, per_output, mid.scratch_len(&x), |ch, out, sc| {
             mid.run_levels(&x, None, true, (ch, 0..l), out, sc)
         })?;
-        Ok(y)
+        Ok((y, [mid.outputs(), l, h, w]))
     }
 
     /// The cost from a graph's output: the output itself, or the features its peeled head
@@ -443,18 +444,15 @@ impl Graphs<'_> {
                             .into_iter()
                             .next()
                             .ok_or_else(|| Error::Input(format!("{file}: no output")))?;
-                        let y = Self::mid(file, p, x, self.threads)?;
+                        let (y, [yc, l, h, w]) = Self::mid(file, p, x, self.threads)?;
                         phases_time = t1.elapsed();
                         self.phases_time += phases_time;
                         // The phases are made one level at a time inside each band of cost
                         // levels (a band also makes the one level its neighbour shares), so
                         // no pass holds the whole `[8·C, L/2, h/2, w/2]` buffer (29.5 MB at
                         // 640×480, 88 MB at 1280×720).
-                        let &[_, _, l, h, w] = &p.input[..] else {
-                            return Err(dv_core::Error::Dimensions("a peeled 3-D layer's input is 5-D").into());
-                        };
                         let k = p.phase_conv()?;
-                        let y = VolumeView::new(VolumeData::F32(&y), p.mid.conv()?.outputs(), l, h, w)?;
+                        let y = VolumeView::new(VolumeData::F32(&y), yc, l, h, w)?;
                         let top_len = dv_core::UpsampleHead::streamed_scratch_len(v, top.channels());
                         let scratch = top_len + k.scratch_len(&y);
                         in_bands(self.threads, cost, plane, scratch, |planes, c, s| {
