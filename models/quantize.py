@@ -3,8 +3,9 @@
 calibrated on validation scenes. A convolution with one output channel that makes a graph
 output (the aggregators' head) stays in float: as int8 it is a one-row matrix product on
 tract's 8-row kernels behind an im2col of 27·C rows, 37 % of an int8 pass at 320×240
-(dv-tract/README.md), and in float ``dv-tract`` runs it in ``dv-core`` as it does for f32. Writes ``*.int8.onnx`` next to the float graphs and reports
-each graph's output error against the float graph in onnxruntime.
+(dv-tract/README.md), and in float ``dv-tract`` runs it in ``dv-core`` as it does for f32.
+Writes ``*.int8.onnx`` next to the float graphs and reports each graph's output error
+against the float graph in onnxruntime.
 
     python -m models.quantize --bundle models/bundle --ckpt models/runs/ref/dv.pt
 """
@@ -53,17 +54,15 @@ def calibration(m: Model, count: int, height: int, width: int) -> dict[str, list
 def float_heads(path: str) -> list[str]:
     """Names of the convolutions with one output channel whose output is a graph output."""
     import onnx
-    from onnx import numpy_helper
 
     g = onnx.load(path).graph
-    weights = {t.name: t for t in g.initializer}
+    out_channels = {t.name: t.dims[0] for t in g.initializer if t.dims}
     outputs = {o.name for o in g.output}
-    heads = []
-    for n in g.node:
-        w = weights.get(n.input[1]) if n.op_type == "Conv" and len(n.input) > 1 else None
-        if w is not None and n.output[0] in outputs and numpy_helper.to_array(w).shape[0] == 1:
-            heads.append(n.name)
-    return heads
+    return [
+        n.name
+        for n in g.node
+        if n.op_type == "Conv" and n.output[0] in outputs and out_channels.get(n.input[1]) == 1
+    ]
 
 
 def main() -> None:
