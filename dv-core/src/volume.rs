@@ -152,6 +152,20 @@ impl Recipe {
         self.groups + 2 * self.cat_features
     }
 
+    /// The relative work of building volume channel `c` (for splitting a build into balanced
+    /// bands of channels, [`build_channels`]): a correlation channel sums `F/G` products per
+    /// element, a concatenation channel only converts and stores, so `F/G + 1` against `1`
+    /// (0 past the last channel).
+    pub fn channel_work(&self, c: usize) -> usize {
+        if c < self.groups {
+            self.gwc_features / self.groups + 1
+        } else if c < self.channels() {
+            1
+        } else {
+            0
+        }
+    }
+
     fn validate(&self) -> Result<(), Error> {
         if self.channels() == 0 {
             return Err(Error::Dimensions("volume recipe has no channels"));

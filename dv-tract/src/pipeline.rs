@@ -549,27 +549,62 @@ fn in_bands<T: Send, F>(
 where
     F: Fn(std::ops::Range<usize>, &mut [T], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
 {
+    in_weighted_bands(threads, out, unit, scratch, |_| 1, f)
+}
+
+/// [`in_bands`] with bands of about equal total `work(unit index)` instead of equal unit
+/// counts (a volume's correlation channels cost several times its concatenation ones).
+fn in_weighted_bands<T: Send, F>(
+    threads: usize,
+    out: &mut [T],
+    unit: usize,
+    scratch: usize,
+    work: impl Fn(usize) -> usize,
+    f: F,
+) -> std::result::Result<(), dv_core::Error>
+where
+    F: Fn(std::ops::Range<usize>, &mut [T], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
+{
     let units = out.len().checked_div(unit).unwrap_or(0);
     let bands = threads.clamp(1, units.max(1));
-    let mut scratch_all = vec![0.0f32; scratch.max(1) * bands];
     if bands == 1 || units * unit != out.len() {
         // One band (or a length that is not whole units, which `f` reports).
-        return f(0..units, out, &mut scratch_all[..scratch]);
+        return f(0..units, out, &mut vec![0.0f32; scratch]);
     }
-    let per = units.div_ceil(bands);
+    let ranges = balanced_ranges(units, bands, work);
+    let mut scratch_all = vec![0.0f32; scratch.max(1) * ranges.len()];
     std::thread::scope(|s| {
         let f = &f;
-        let jobs: Vec<_> = out
-            .chunks_mut(per * unit)
-            .zip(scratch_all.chunks_mut(scratch.max(1)))
-            .enumerate()
-            .map(|(i, (band, sc))| {
-                let range = i * per..i * per + band.len() / unit;
-                s.spawn(move || f(range, band, &mut sc[..scratch]))
-            })
-            .collect();
+        let mut rest = out;
+        let mut jobs = Vec::with_capacity(ranges.len());
+        for (range, sc) in ranges.into_iter().zip(scratch_all.chunks_mut(scratch.max(1))) {
+            let (band, tail) = std::mem::take(&mut rest).split_at_mut(range.len() * unit);
+            rest = tail;
+            jobs.push(s.spawn(move || f(range, band, &mut sc[..scratch])));
+        }
         join_bands(jobs).map(drop)
     })
+}
+
+/// `0..units` cut into at most `bands` non-empty contiguous ranges of about equal total
+/// `work`: a unit joins the current range while its midpoint in the running total is at or
+/// below the range's share, so equal work gives ranges of `units / bands` give or take one.
+fn balanced_ranges(units: usize, bands: usize, work: impl Fn(usize) -> usize) -> Vec<std::ops::Range<usize>> {
+    let total: usize = (0..units).map(&work).sum();
+    let mut ranges = Vec::with_capacity(bands);
+    let (mut start, mut done) = (0, 0);
+    for u in 0..units {
+        let w = work(u);
+        let share = total * (ranges.len() + 1);
+        // `done + w/2 > total·(k+1)/bands`, in integers.
+        if u > start && ranges.len() + 1 < bands && (2 * done + w) * bands > 2 * share {
+            ranges.push(start..u);
+            start = u;
+        }
+        done += w;
+    }
+    ranges.push(start..units);
+    ranges
 }
 
 /// Runs the peeled encoder convolutions on the plan's outputs; returns every step's output,
@@ -1176,12 +1211,14 @@ impl Pipeline {
         // The build writes every element, so last frame's values need no clearing.
         let len = recipe.channels() * LEVELS * grid.cells();
         let mut volume = reuse(std::mem::take(&mut self.frame_buffers.volume), len, false);
-        // One band of whole channels per thread (the same values as one band).
-        in_bands(
+        // One band of whole channels per thread, balanced by their work (the same values as
+        // one band).
+        in_weighted_bands(
             self.options.threads,
             &mut volume,
             LEVELS * grid.cells(),
             0,
+            |c| recipe.channel_work(c),
             |channels, part, _| build_channels(&recipe, &feats, LEVELS, channels, part),
         )?;
         timings.volume = t0.elapsed();
@@ -1359,6 +1396,75 @@ impl Front {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn balanced_ranges_cover_every_unit_once_and_share_the_work() {
+        // The reference volume: 8 correlation channels of work 5, 8 concatenation ones of 1.
+        let recipe = dv_core::volume::Recipe {
+            groups: 8,
+            gwc_features: 32,
+            cat_features: 4,
+        };
+        let work = |c| recipe.channel_work(c);
+        assert_eq!(balanced_ranges(16, 1, work), [0..16]);
+        // Work 25 / 23 on two bands, 10 / 15 / 10 / 13 on four.
+        assert_eq!(balanced_ranges(16, 2, work), [0..5, 5..16]);
+        assert_eq!(balanced_ranges(16, 4, work), [0..2, 2..5, 5..7, 7..16]);
+        // Equal work: equal counts, give or take one.
+        assert_eq!(balanced_ranges(16, 2, |_| 1), [0..8, 8..16]);
+        assert_eq!(balanced_ranges(7, 3, |_| 1), [0..2, 2..5, 5..7]);
+        for (units, bands) in [(1, 4), (3, 8), (48, 3), (16, 16), (5, 2)] {
+            let r = balanced_ranges(units, bands, |u| 1 + u % 3);
+            assert!(
+                r.len() <= bands && r.iter().all(|r| !r.is_empty()),
+                "{units} {bands}: {r:?}"
+            );
+            assert_eq!(r.first().map(|r| r.start), Some(0));
+            assert_eq!(r.last().map(|r| r.end), Some(units));
+            assert!(r.windows(2).all(|p| p[0].end == p[1].start), "{r:?}");
+        }
+    }
+
+    #[test]
+    fn weighted_bands_build_the_same_volume_as_one_band() {
+        let recipe = dv_core::volume::Recipe {
+            groups: 2,
+            gwc_features: 8,
+            cat_features: 1,
+        };
+        let (h, w, levels) = (3, 7, 4);
+        let plane = h * w;
+        let ramp = |n: usize, k: f32| (0..n).map(|i| (i as f32 * k).sin() * 3.0).collect::<Vec<_>>();
+        let (gl, gr) = (ramp(8 * plane, 0.37), ramp(8 * plane, 0.91));
+        let (cl, cr) = (ramp(plane, 1.3), ramp(plane, 0.55));
+        let feats = Features {
+            gwc_left: &gl,
+            gwc_right: &gr,
+            cat_left: &cl,
+            cat_right: &cr,
+            h,
+            w,
+        };
+        let len = recipe.channels() * levels * plane;
+        let mut want = vec![f16::ZERO; len];
+        build_channels(&recipe, &feats, levels, 0..recipe.channels(), &mut want).unwrap();
+        for threads in 1..=5 {
+            let mut got = vec![f16::from_f32(9.0); len];
+            in_weighted_bands(
+                threads,
+                &mut got,
+                levels * plane,
+                0,
+                |c| recipe.channel_work(c),
+                |ch, part, _| build_channels(&recipe, &feats, levels, ch, part),
+            )
+            .unwrap();
+            assert!(
+                got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{threads} threads"
+            );
+        }
+    }
 
     #[test]
     fn banded_noise_gives_one_fills_values_on_any_thread_count() {
