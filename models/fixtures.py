@@ -9,7 +9,10 @@ Files (little-endian f32 ``.npy`` unless noted):
 ``cat_right`` (encoder outputs ``[1,F,h,w]``), ``volume`` ``[1,C,L,h,w]``, ``base_cost``
 ``[1,1,L,h,w]``, ``filter_probe`` and ``aggregator_cost`` (the aggregator on a fixed filter),
 ``base_disparity`` ``[H,W]``, ``noise_NN`` (the recorded draws, ``[L,h,w]`` each, in order),
-``step_NN_disparity`` and ``dv_disparity`` ``[H,W]`` for preset ``acvnet-sceneflow``.
+``step_NN_disparity`` and ``dv_disparity`` ``[H,W]`` for preset ``acvnet-sceneflow``. The
+graph outputs take the f32 ``volume``; the chain (``base_disparity`` on) takes it rounded to
+f16, as the runtime stores it, and ``base_disparity_f32_volume`` is the base from the f32
+volume (what that rounding costs).
 """
 
 from __future__ import annotations
@@ -57,11 +60,16 @@ def main() -> None:
         probe = torch.rand(1, 1, net.LEVELS, vol.shape[3], vol.shape[4], generator=torch.Generator().manual_seed(5))
         save("filter_probe", probe)
         save("aggregator_cost", m.dv.cost5d(vol, probe))
-        d_base, u_base = net.regress(base_cost[:, 0])
+        # The chain reads the volume as the runtime stores it between steps, in f16 (DESIGN §2,
+        # issue 4): that rounding is a runtime choice measured on its own (the f32-volume base
+        # below), not a difference in the math the parity test checks.
+        vol16 = vol.half().float()
+        save("base_disparity_f32_volume", net.regress(base_cost[:, 0])[0][0])
+        d_base, u_base = net.regress(m.base.cost5d(vol16)[:, 0])
         save("base_disparity", d_base[0])
         save("base_uncertainty", u_base[0])
         noise = sampler.Noise(seed=123, record=True)
-        d, u, steps = sampler.sample(vol, m.base, m.dv, m.bias, sampler.PRESETS[a.preset], noise)
+        d, u, steps = sampler.sample(vol16, m.base, m.dv, m.bias, sampler.PRESETS[a.preset], noise)
     for i, n in enumerate(noise.drawn):
         save(f"noise_{i:02d}", n)
     for i, st in enumerate(steps):

@@ -1,6 +1,7 @@
 """CI smoke test of the whole recipe at a tiny size: generate a few scenes, train the base and
-the DV stage for 2 iterations each, export, and check every exported graph against PyTorch in
-onnxruntime (max abs diff printed; fails above 1e-3).
+the DV stage for 2 iterations each (the DV stage on the base's own answers), export, and
+check every exported graph against PyTorch in onnxruntime (max abs diff printed; fails
+above 1e-3).
 
     python -m models.smoke --out /tmp/dv-smoke
 """
@@ -27,7 +28,9 @@ def main() -> None:
     assert len(os.listdir(f"{a.out}/data")) == 3
     common = ["--out", f"{a.out}/run", "--iters", "2", "--height", "64", "--width", "128", "--pool", "4", "--batch", "2", "--log-every", "1"]
     for stage in ("base", "dv"):
-        subprocess.run([sys.executable, "-m", "models.train", "--stage", stage, *common], check=True)
+        # The DV stage noises the base's own answer in every batch (`--base-filter`'s path).
+        extra = ["--base-filter", "1"] if stage == "dv" else []
+        subprocess.run([sys.executable, "-m", "models.train", "--stage", stage, *common, *extra], check=True)
     diffs = export.export(f"{a.out}/run/dv.pt", f"{a.out}/bundle")
     for k, v in diffs.items():
         print(f"onnxruntime vs PyTorch, {k}: max abs diff {v:.3g}")

@@ -25,7 +25,11 @@ small encoder's correlation stayed near chance (winner-take-all 87 % bad-3 at 1/
 4 000 iterations). ``--ce 0 --corr-ce 0`` is the plain DESIGN §1.6 loss.
 Stage ``dv`` freezes the encoder, copies the base aggregator's weights into the DV aggregator
 and trains it with the time MLP under the forward process: one ``t ~ U{0..T−1}`` per batch,
-``x_t = sqrt(ᾱ_t)·(2·twohot(gt)−1) + sqrt(1−ᾱ_t)·ε``, ``W = filter(x_t, b(t))``.
+``x_t = sqrt(ᾱ_t)·(2·twohot(gt)−1) + sqrt(1−ᾱ_t)·ε``, ``W = filter(x_t, b(t))``. With
+``--base-filter P`` a share ``P`` of the batches noise the frozen base network's own answer
+instead of ``gt`` (the loss still targets ``gt``): at inference the filter comes from the base
+(renewal's q-sample of its two-hot, and states built on it), not from the ground truth, and a
+net trained only on noised ground truth learns to trust a filter that is then wrong.
 Both stages stop after ``--iters`` iterations or ``--minutes`` minutes, whichever comes first,
 checkpoint every ``--ckpt-every`` iterations, and resume from ``OUT/<stage>.pt`` if present.
 Fixed seeds; the log is ``OUT/<stage>.log`` (one line per logging interval).
@@ -118,6 +122,12 @@ def main() -> None:
     p.add_argument("--corr-ce", type=float, default=1.0, help="weight of the cross-entropy on the raw correlation (base stage)")
     p.add_argument("--ckpt-every", type=int, default=100)
     p.add_argument("--log-every", type=int, default=20)
+    p.add_argument(
+        "--base-filter",
+        type=float,
+        default=0.0,
+        help="dv stage: share of batches whose filter noises the base network's answer instead of the ground truth",
+    )
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", default="cpu")
     a = p.parse_args()
@@ -144,6 +154,7 @@ def main() -> None:
         base_agg.load_state_dict(base["aggregator"])
         dv_agg.load_state_dict(base["aggregator"])  # fine-tune from the base's weights
         enc.eval()
+        base_agg.eval()  # frozen: only `--base-filter` runs it
         for q in enc.parameters():
             q.requires_grad_(False)
         params = list(dv_agg.parameters()) + list(tmlp.parameters())
@@ -226,7 +237,12 @@ def main() -> None:
             with torch.no_grad():
                 vol = net.build_volume(*enc(left, right))
             t = int(torch.randint(0, net.T_STEPS, (1,), generator=gen))
-            filt = q_sample_filter(disp, t, tmlp, ab, gen)
+            x0_from = disp
+            # The draw is skipped at 0 so that the plain recipe's random stream is unchanged.
+            if a.base_filter > 0 and float(torch.rand((1,), generator=gen)) < a.base_filter:
+                with torch.no_grad():
+                    x0_from = net.regress(base_agg(vol))[0]
+            filt = q_sample_filter(x0_from, t, tmlp, ab, gen)
             cost = dv_agg(vol, filt)
         # The loss sees the exact regression at a random subset of pixels (regress_at), which
         # is ~30x cheaper than materialising the full maxdisp x H x W probability volume.
