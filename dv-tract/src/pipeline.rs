@@ -1406,7 +1406,8 @@ mod tests {
             cat_features: 4,
         };
         let work = |c| recipe.channel_work(c);
-        assert_eq!(balanced_ranges(16, 1, work), [0..16]);
+        let one = balanced_ranges(16, 1, work);
+        assert_eq!((one.len(), one.first().cloned()), (1, Some(0..16)));
         // Work 25 / 23 on two bands, 10 / 15 / 10 / 13 on four.
         assert_eq!(balanced_ranges(16, 2, work), [0..5, 5..16]);
         assert_eq!(balanced_ranges(16, 4, work), [0..2, 2..5, 5..7, 7..16]);
