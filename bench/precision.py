@@ -32,6 +32,7 @@ def main() -> None:
     p.add_argument("--count", type=int, default=3)
     p.add_argument("--precisions", default="f32,f16,int8")
     p.add_argument("--preset", default="acvnet-sceneflow")
+    p.add_argument("--model", help="a bundle folder (default: the one built into dv)")
     a = p.parse_args()
     w, h = (int(v) for v in a.size.split("x"))
     precs = a.precisions.split(",")
@@ -50,7 +51,9 @@ def main() -> None:
             res = {}
             for q in precs:
                 out = os.path.join(tmp, f"{i}_{q}.pfm")
-                r = subprocess.run([a.dv, "infer", *pair, "-o", out, "--precision", q, "--preset", a.preset], capture_output=True, text=True)
+                model = ["--model", a.model] if a.model else []
+                cmd = [a.dv, "infer", *pair, "-o", out, "--precision", q, "--preset", a.preset, *model]
+                r = subprocess.run(cmd, capture_output=True, text=True)
                 if r.returncode != 0:
                     sys.exit(f"dv infer --precision {q}: {r.stderr.strip()}")
                 res[q] = np.array(read(out)[1], dtype=np.float32).reshape(h, w)

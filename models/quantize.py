@@ -75,7 +75,11 @@ def main() -> None:
     p.add_argument("--bundle", default="models/bundle")
     p.add_argument("--ckpt", default="models/runs/ref/dv.pt")
     p.add_argument("--count", type=int, default=8)
+    p.add_argument("--calibrate", choices=["minmax", "percentile", "entropy"], default="minmax",
+                   help="how activation ranges are calibrated (onnxruntime's CalibrationMethod)")
     a = p.parse_args()
+    method = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
+              "entropy": CalibrationMethod.Entropy}[a.calibrate]
     m = Model(a.ckpt)
     feeds = calibration(m, a.count, 64, 160)
     digests = {}
@@ -86,7 +90,7 @@ def main() -> None:
         quant_pre_process(src, pre, skip_symbolic_shape=True)
         quantize_static(pre, dst, _Reader(fs[:-1]), quant_format=QuantFormat.QOperator, op_types_to_quantize=["Conv"],
                         per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=float_heads(pre))
+                        calibrate_method=method, nodes_to_exclude=float_heads(pre))
         ref = ort.InferenceSession(src, providers=["CPUExecutionProvider"]).run(None, fs[-1])
         got = ort.InferenceSession(dst, providers=["CPUExecutionProvider"]).run(None, fs[-1])
         os.remove(pre)
