@@ -235,6 +235,8 @@ def speed(a, params: dict, mach: dict) -> list[dict]:
                 if r["precision"] == "f16":
                     continue  # onnxruntime's CPU provider has no f16 kernels either
                 f = file.replace(".onnx", suffix)
+                if not os.path.exists(os.path.join(a.bundle, f)):
+                    f = file  # no int8 variant: dv runs the f32 graph, and so does onnxruntime
                 feed = ort_compare.feeds(file, pw, ph, manifest["channels"], manifest["levels"], rng)
                 ort[label] = ort_compare.ort_ms(os.path.join(a.bundle, f), feed, r["threads"], a.runs)
             row = {

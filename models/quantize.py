@@ -1,11 +1,21 @@
 """int8 variants of a bundle's graphs: static QOperator quantisation of the convolutions only
 (``QLinearConv``; no ``QLinearAdd``, which tract does not run), per-channel weights,
-calibrated on validation scenes. A convolution with one output channel that makes a graph
-output (the aggregators' head) stays in float: as int8 it is a one-row matrix product on
-tract's 8-row kernels behind an im2col of 27·C rows, 37 % of an int8 pass at 320×240
-(dv-tract/README.md), and in float ``dv-tract`` runs it in ``dv-core`` as it does for f32.
-Writes ``*.int8.onnx`` next to the float graphs and reports each graph's output error
-against the float graph in onnxruntime.
+calibrated on validation scenes.
+
+By default only the two aggregators are quantised (~90 % of a default frame's multiply-adds);
+the encoder stays f32 and ``dv-tract`` runs its f32 graph in int8 mode. As int8, the retrained
+encoder alone moved the base network's disparity by 1.30 px mean on four held-out val scenes
+at 320×128 (onnxruntime), 0.75 px with its image convs in float (session 20), where both
+aggregators together cost 0.33 px (`bench/precision.py --preset base`). ``--graphs`` chooses.
+
+Kept in float inside a quantised graph: a convolution with one output channel that makes a
+graph output (the aggregators' head: as int8 it is a one-row matrix product on tract's 8-row
+kernels behind an im2col of 27·C rows, 37 % of an int8 pass at 320×240, dv-tract/README.md;
+in float ``dv-tract`` runs it in ``dv-core`` as it does for f32), and the convolutions that
+read the images (three input channels; the first layer loses the most).
+
+Writes ``*.int8.onnx`` next to the float graphs, removes those of graphs not chosen, and
+reports each graph's output error against the float graph in onnxruntime.
 
     python -m models.quantize --bundle models/bundle --ckpt models/runs/ref/dv.pt
 """
@@ -51,18 +61,25 @@ def calibration(m: Model, count: int, height: int, width: int) -> dict[str, list
     return feeds
 
 
-def float_heads(path: str) -> list[str]:
-    """Names of the convolutions with one output channel whose output is a graph output."""
+def float_convs(path: str) -> list[str]:
+    """Names of the convolutions kept in float: those with one output channel whose output is
+    a graph output (the heads), and those that read an image input (three channels)."""
     import onnx
 
     g = onnx.load(path).graph
-    out_channels = {t.name: t.dims[0] for t in g.initializer if t.dims}
+    dims = {t.name: list(t.dims) for t in g.initializer if t.dims}
     outputs = {o.name for o in g.output}
-    return [
-        n.name
-        for n in g.node
-        if n.op_type == "Conv" and n.output[0] in outputs and out_channels.get(n.input[1]) == 1
-    ]
+    images = {i.name for i in g.input if len(i.type.tensor_type.shape.dim) == 4
+              and i.type.tensor_type.shape.dim[1].dim_value == 3}
+    keep = []
+    for n in g.node:
+        if n.op_type != "Conv":
+            continue
+        w = dims.get(n.input[1], [])
+        head = n.output[0] in outputs and w[:1] == [1]
+        if head or n.input[0] in images:
+            keep.append(n.name)
+    return keep
 
 
 def main() -> None:
@@ -77,20 +94,34 @@ def main() -> None:
     p.add_argument("--count", type=int, default=8)
     p.add_argument("--calibrate", choices=["minmax", "percentile", "entropy"], default="minmax",
                    help="how activation ranges are calibrated (onnxruntime's CalibrationMethod)")
+    p.add_argument("--graphs", default="base_aggregator,aggregator",
+                   help="comma-separated graphs to quantise (encoder, base_aggregator, aggregator); "
+                   "the others' int8 files are removed from the bundle")
     a = p.parse_args()
+    chosen = a.graphs.split(",")
+    known = ("encoder", "base_aggregator", "aggregator")
+    if not chosen or any(g not in known for g in chosen):
+        p.error(f"--graphs: choose from {', '.join(known)}")
     method = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
               "entropy": CalibrationMethod.Entropy}[a.calibrate]
     m = Model(a.ckpt)
     feeds = calibration(m, a.count, 64, 160)
     digests = {}
+    for name in known:
+        stale = f"{a.bundle}/{name}.int8.onnx"
+        if name not in chosen and os.path.exists(stale):
+            os.remove(stale)
+            print(f"{name}: removed {stale} (not in --graphs)")
     for name, fs in feeds.items():
+        if name not in chosen:
+            continue
         src, dst = f"{a.bundle}/{name}.onnx", f"{a.bundle}/{name}.int8.onnx"
         # Fold the exporter's Identity-wrapped weights into initializers first.
         pre = f"{a.bundle}/{name}.pre.onnx"
         quant_pre_process(src, pre, skip_symbolic_shape=True)
         quantize_static(pre, dst, _Reader(fs[:-1]), quant_format=QuantFormat.QOperator, op_types_to_quantize=["Conv"],
                         per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=method, nodes_to_exclude=float_heads(pre))
+                        calibrate_method=method, nodes_to_exclude=float_convs(pre))
         ref = ort.InferenceSession(src, providers=["CPUExecutionProvider"]).run(None, fs[-1])
         got = ort.InferenceSession(dst, providers=["CPUExecutionProvider"]).run(None, fs[-1])
         os.remove(pre)
@@ -99,7 +130,7 @@ def main() -> None:
         digests[f"{name}.int8.onnx"] = sha256(dst)
     # `[sha256]` is the manifest's last table: the int8 files' digests join it.
     with open(f"{a.bundle}/model.toml") as f:
-        lines = [ln for ln in f if not any(ln.startswith(f'"{k}"') for k in digests)]
+        lines = [ln for ln in f if not any(ln.startswith(f'"{k}.int8.onnx"') for k in known)]
     with open(f"{a.bundle}/model.toml", "w") as f:
         f.writelines(lines + [f'"{k}" = "{v}"\n' for k, v in digests.items()])
 

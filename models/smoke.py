@@ -1,7 +1,8 @@
 """CI smoke test of the whole recipe at a tiny size: generate a few scenes, train the base and
 the DV stage for 2 iterations each (the DV stage on the base's own answers), export, and
 check every exported graph against PyTorch in onnxruntime (max abs diff printed; fails
-above 1e-3).
+above 1e-3), then write the int8 variants (``models.quantize``: the aggregators', none for the
+encoder, their checksums in ``model.toml``).
 
     python -m models.smoke --out /tmp/dv-smoke
 """
@@ -37,6 +38,14 @@ def main() -> None:
     bad = {k: v for k, v in diffs.items() if not v < 1e-3}
     if bad:
         sys.exit(f"exported graphs disagree with PyTorch: {bad}")
+    subprocess.run([sys.executable, "-m", "models.quantize", "--bundle", f"{a.out}/bundle",
+                    "--ckpt", f"{a.out}/run/dv.pt", "--count", "2"], check=True)
+    toml = open(f"{a.out}/bundle/model.toml").read()
+    for name in ("base_aggregator", "aggregator"):
+        if not os.path.isfile(f"{a.out}/bundle/{name}.int8.onnx") or f'"{name}.int8.onnx"' not in toml:
+            sys.exit(f"models.quantize wrote no {name}.int8.onnx or no checksum for it")
+    if os.path.exists(f"{a.out}/bundle/encoder.int8.onnx") or "encoder.int8.onnx" in toml:
+        sys.exit("models.quantize wrote an int8 encoder by default")
     print("smoke test passed")
 
 

@@ -14,7 +14,7 @@ macro_rules! files {
 #[cfg(feature = "onnx")]
 const BUNDLE: &[(&str, &[u8])] = files!("bundle":
     "model.toml", "time_bias.bin", "encoder.onnx", "base_aggregator.onnx", "aggregator.onnx",
-    "encoder.int8.onnx", "base_aggregator.int8.onnx", "aggregator.int8.onnx");
+    "base_aggregator.int8.onnx", "aggregator.int8.onnx");
 
 // NNEF graphs are fixed to sizes: the demo's 320x128, VGA and 720p (padded to 16).
 #[cfg(not(feature = "onnx"))]

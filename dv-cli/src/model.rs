@@ -4,7 +4,6 @@ use crate::embedded;
 use crate::io::{Outputs, Rgb};
 use crate::run::{self, Method};
 use anyhow::{bail, Context, Result};
-use dv_tract::graph::int8_file;
 use dv_tract::{Bundle, Options, Pipeline, Precision};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -73,10 +72,20 @@ fn info(b: &Bundle) {
     println!("default preset   {}", m.default_preset);
     let presets: Vec<&str> = dv_tract::dv_core::Preset::ALL.iter().map(|p| p.name()).collect();
     println!("presets          base, {}", presets.join(", "));
-    let int8 = [&m.graphs.encoder, &m.graphs.base_aggregator, &m.graphs.aggregator]
-        .iter()
-        .all(|g| b.file(&int8_file(&g.file)).is_ok());
-    println!("precisions       f32, f16{}", if int8 { ", int8" } else { "" });
+    let int8 = b.int8_graphs();
+    let int8 = match int8.len() {
+        0 => String::new(),
+        3 => ", int8".to_string(),
+        _ => {
+            let f32_only: Vec<&str> = [&m.graphs.encoder, &m.graphs.base_aggregator, &m.graphs.aggregator]
+                .into_iter()
+                .map(|g| g.file.as_str())
+                .filter(|f| !int8.contains(f))
+                .collect();
+            format!(", int8 ({}; {} runs f32)", int8.join(", "), f32_only.join(", "))
+        }
+    };
+    println!("precisions       f32, f16{int8}");
     println!("files");
     for (name, data) in b.files() {
         let sum = m.sha256.get(name).map_or("", String::as_str);
@@ -86,7 +95,7 @@ fn info(b: &Bundle) {
 
 fn check(b: Bundle, f16: bool) -> Result<()> {
     let m = b.manifest();
-    let has_int8 = b.file(&int8_file(&m.graphs.encoder.file)).is_ok();
+    let has_int8 = !b.int8_graphs().is_empty();
     let mut precisions = vec![Precision::F32];
     if f16 {
         precisions.push(Precision::F16);

@@ -2,6 +2,7 @@
 //! Everything is validated before use: format, files, checksums, sizes, the bias table.
 
 use crate::error::{Error, Result};
+use crate::graph::{int8_file, Precision};
 use dv_core::config::Preset;
 use dv_core::volume::Recipe;
 use serde::Deserialize;
@@ -395,6 +396,28 @@ impl Bundle {
             ar.append_data(&mut header, name, data.as_slice()).map_err(io)?;
         }
         ar.into_inner().map_err(io)?.finish().map_err(io)
+    }
+
+    /// The file a graph runs from at `precision`: for [`Precision::Int8`] its int8 variant
+    /// ([`int8_file`]) when the bundle has one, else `file` itself.
+    pub fn graph_file(&self, file: &str, precision: Precision) -> String {
+        let int8 = int8_file(file);
+        if precision == Precision::Int8 && self.files.contains_key(&int8) {
+            int8
+        } else {
+            file.to_string()
+        }
+    }
+
+    /// The manifest's graph files (encoder, base aggregator, aggregator) that have an int8
+    /// variant in the bundle.
+    pub fn int8_graphs(&self) -> Vec<&str> {
+        let g = &self.manifest.graphs;
+        [&g.encoder, &g.base_aggregator, &g.aggregator]
+            .into_iter()
+            .map(|spec| spec.file.as_str())
+            .filter(|f| self.files.contains_key(&int8_file(f)))
+            .collect()
     }
 
     /// The bytes of a bundle file (checksummed).

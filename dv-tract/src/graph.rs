@@ -24,7 +24,8 @@ pub enum Precision {
     /// kept in f32 (it turns features into logits; in f16 it cost ~1.3 px, DESIGN §8). Native only
     /// on ARM cores with FP16 arithmetic; emulated (very slowly) elsewhere.
     F16,
-    /// The bundle's int8 (`QLinearConv`) graph variants (`*.int8.onnx`).
+    /// The bundle's int8 (`QLinearConv`) graph variants (`*.int8.onnx`); a graph without one
+    /// runs its f32 file (the reference bundle ships int8 aggregators and an f32 encoder).
     Int8,
 }
 

@@ -5,7 +5,7 @@
 use crate::bundle::{Bundle, LEVELS};
 use crate::error::{Error, Result};
 use crate::graph::{
-    self, int8_file, Feed, FirstLayer, Graph, PeeledConvs, PeeledInput, PeeledPhases, Plan, Planned, Precision, Value,
+    self, Feed, FirstLayer, Graph, PeeledConvs, PeeledInput, PeeledPhases, Plan, Planned, Precision, Value,
 };
 use dv_core::config::Config;
 use dv_core::volume::{build_channels, Features, VolumeData, VolumeView};
@@ -885,7 +885,8 @@ pub const MIN_SIDE: usize = 16;
 
 impl Pipeline {
     /// Parses the bundle's graphs and checks their interfaces.
-    /// With [`Precision::Int8`] the bundle's `*.int8.*` graph variants are used.
+    /// With [`Precision::Int8`] the bundle's `*.int8.*` graph variants are used where it has
+    /// them, the f32 graphs elsewhere; a bundle with none is an error.
     pub fn new(bundle: Bundle, options: Options) -> Result<Pipeline> {
         if options.threads == 0 || options.threads > MAX_THREADS {
             return Err(Error::Input(format!(
@@ -897,10 +898,12 @@ impl Pipeline {
             crate::alloc::map_large_blocks(LEAN_HEAP_MMAP_BYTES);
         }
         let g = bundle.manifest().graphs.clone();
-        let file = |f: &str| match options.precision {
-            Precision::Int8 => int8_file(f),
-            _ => f.to_string(),
-        };
+        if options.precision == Precision::Int8 && bundle.int8_graphs().is_empty() {
+            return Err(Error::Input(
+                "int8: the bundle has no int8 graphs (`*.int8.onnx`; models/quantize.py writes them)".into(),
+            ));
+        }
+        let file = |f: &str| bundle.graph_file(f, options.precision);
         let encoder = Graph::parse(&bundle, &g.encoder, &file(&g.encoder.file))?;
         let base = Graph::parse(&bundle, &g.base_aggregator, &file(&g.base_aggregator.file))?;
         let aggregator = Graph::parse(&bundle, &g.aggregator, &file(&g.aggregator.file))?;

@@ -238,3 +238,49 @@ fn retain_budget_is_the_room_left_under_the_peak() {
     let q = Pipeline::new(Bundle::load(shipped()).unwrap(), int8).unwrap();
     assert_eq!(q.retain_budget(320, 240, peak), 0);
 }
+
+#[test]
+fn int8_uses_each_graphs_int8_variant_where_the_bundle_has_one() {
+    let shipped_b = Bundle::load(shipped()).unwrap();
+    // The reference bundle ships int8 aggregators and an f32 encoder (models/quantize.py).
+    assert_eq!(shipped_b.int8_graphs(), ["base_aggregator.onnx", "aggregator.onnx"]);
+    assert_eq!(shipped_b.graph_file("encoder.onnx", Precision::Int8), "encoder.onnx");
+    assert_eq!(
+        shipped_b.graph_file("aggregator.onnx", Precision::Int8),
+        "aggregator.int8.onnx"
+    );
+    assert_eq!(
+        shipped_b.graph_file("aggregator.onnx", Precision::F32),
+        "aggregator.onnx"
+    );
+
+    let (w, h) = (64, 32);
+    let px: Vec<u8> = (0..w * h * 3).map(|i| ((i * 2654435761usize) >> 13) as u8).collect();
+    let img = Image::new(w, h, &px);
+    let base = |files: BTreeMap<String, Vec<u8>>, precision| {
+        let options = Options {
+            precision,
+            ..Options::default()
+        };
+        let mut p = Pipeline::new(Bundle::from_files(files).unwrap(), options).unwrap();
+        p.run_base(&img, &img).unwrap().disparity
+    };
+    let f32_base = base(files(), Precision::F32);
+    // With the base aggregator's int8 file the base network's answer changes …
+    assert_ne!(base(files(), Precision::Int8), f32_base, "int8 base graph not used");
+    // … and without it, int8 runs the f32 encoder and base: the same bits as f32.
+    let mut no_base_int8 = files();
+    no_base_int8.remove("base_aggregator.int8.onnx");
+    assert_eq!(base(no_base_int8.clone(), Precision::Int8), f32_base);
+
+    // No int8 variant at all: a clear error, not a missing-file one per graph.
+    no_base_int8.remove("aggregator.int8.onnx");
+    let options = Options {
+        precision: Precision::Int8,
+        ..Options::default()
+    };
+    let e = Pipeline::new(Bundle::from_files(no_base_int8).unwrap(), options)
+        .err()
+        .expect("int8 without int8 graphs");
+    assert!(matches!(&e, Error::Input(m) if m.contains("no int8 graphs")), "{e:?}");
+}

@@ -340,7 +340,13 @@ fn eval_skips_a_broken_frame_and_exits_3() {
 #[test]
 fn model_info_check_convert_and_nnef_inference() {
     let o = ok(&["model", "info"]);
-    assert!(String::from_utf8_lossy(&o.stdout).contains("gwcnet-lite-dv"));
+    let info = String::from_utf8_lossy(&o.stdout);
+    assert!(info.contains("gwcnet-lite-dv"), "{info}");
+    // The shipped int8 variants are the aggregators'; the encoder stays f32 (models/quantize.py).
+    assert!(
+        info.contains("int8 (base_aggregator.onnx, aggregator.onnx; encoder.onnx runs f32)"),
+        "{info}"
+    );
     let o = ok(&["model", "check", s(&bundle_dir())]);
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains("ok  f32") && text.contains("ok  int8"), "{text}");
