@@ -126,8 +126,10 @@ def _export(module: nn.Module, args: tuple, path: str, inputs: list[str], output
     )
 
 
-def export(ckpt: str, out: str, name: str = "gwcnet-lite-dv", default_preset: str = "acvnet-sceneflow") -> dict:
-    """Writes the bundle; returns {graph: max abs diff vs PyTorch in onnxruntime}."""
+def export(ckpt: str, out: str, name: str = "gwcnet-lite-dv", default_preset: str = "acvnet-sceneflow",
+           default_renewal: bool = True) -> dict:
+    """Writes the bundle; returns {graph: max abs diff vs PyTorch in onnxruntime}.
+    ``default_renewal=False`` makes the bundle's default the preset without volume renewal."""
     os.makedirs(out, exist_ok=True)
     m = Model(ckpt)
     H, W = 64, 128
@@ -159,7 +161,7 @@ channels = {net.VOLUME_CHANNELS}
 timesteps = {net.T_STEPS}
 pad_multiple = {net.PAD_MULTIPLE}
 default_preset = "{default_preset}"
-trained_iterations = {m.iters}
+{"" if default_renewal else "# The default runs the preset without volume renewal (chosen on validation data)." + chr(10) + "default_renewal = false" + chr(10)}trained_iterations = {m.iters}
 
 [normalisation]
 # RGB order; pixel / 255, then (x - mean) / std.
@@ -225,8 +227,9 @@ def main() -> None:
     p.add_argument("--ckpt", default="models/runs/ref/dv.pt")
     p.add_argument("--out", default="models/bundle")
     p.add_argument("--preset", default="acvnet-sceneflow", help="the bundle's default sampler preset")
+    p.add_argument("--no-renewal", action="store_true", help="the default runs the preset without volume renewal")
     a = p.parse_args()
-    diffs = export(a.ckpt, a.out, default_preset=a.preset)
+    diffs = export(a.ckpt, a.out, default_preset=a.preset, default_renewal=not a.no_renewal)
     for k, v in diffs.items():
         print(f"onnxruntime vs PyTorch, {k}: max abs diff {v:.3g}")
 

@@ -69,7 +69,7 @@ fn info(b: &Bundle) {
         m.volume.cat_features
     );
     println!("pad multiple     {}", m.pad_multiple);
-    println!("default preset   {}", m.default_preset);
+    println!("default preset   {}", b.default_name());
     let presets: Vec<&str> = dv_tract::dv_core::Preset::ALL.iter().map(|p| p.name()).collect();
     println!("presets          base, {}", presets.join(", "));
     let int8 = b.int8_graphs();
@@ -111,7 +111,7 @@ fn check(b: Bundle, f16: bool) -> Result<()> {
         height: h,
         data,
     };
-    let method = Method::preset(&m.default_preset)?;
+    let method = Method::Sampler(b.default_name(), b.default_config());
     for p in precisions {
         let options = Options {
             precision: p,

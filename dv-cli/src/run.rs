@@ -176,30 +176,36 @@ impl ModelArgs {
         Ok(b)
     }
 
-    /// The method these options name, with the bundle's default preset as fallback.
+    /// The method these options name, with the bundle's default ([`Bundle::default_config`]) as fallback.
     pub fn method(&self, bundle: &Bundle) -> Result<Method> {
         // `--steps N` alone is the paper's step ablation of the acvnet-sceneflow schedule,
         // whatever the bundle's default preset is.
-        let name = self.preset.clone().unwrap_or_else(|| {
-            if self.steps.is_some() {
-                Preset::AcvnetSceneflow.name().to_string()
-            } else {
-                bundle.default_preset().name().to_string()
-            }
-        });
-        let mut m = Method::preset(&name)?;
+        let mut m = match (&self.preset, self.steps) {
+            (Some(p), _) => Method::preset(p)?,
+            (None, Some(_)) => Method::preset(Preset::AcvnetSceneflow.name())?,
+            // The bundle's default, which may have the preset's renewal off.
+            (None, None) => Method::Sampler(bundle.default_name(), bundle.default_config()),
+        };
         if let Some(s) = self.steps {
             if !matches!(&m, Method::Sampler(n, _) if n == Preset::AcvnetSceneflow.name()) {
-                bail!("--steps applies to the acvnet-sceneflow schedule only (not `{name}`)");
+                bail!(
+                    "--steps applies to the acvnet-sceneflow schedule only (not `{}`)",
+                    m.name()
+                );
             }
             m = Method::Sampler(format!("{s}-steps"), Config::ablation_steps(s as usize)?);
         }
+        self.ablate(m)
+    }
+
+    /// `m` with `--no-renewal` / `--no-integration` applied.
+    fn ablate(&self, mut m: Method) -> Result<Method> {
         if self.no_renewal || self.no_integration {
             let Method::Sampler(n, mut c) = m else {
                 bail!("--no-renewal / --no-integration need a sampler preset, not `base`");
             };
             let mut n = n;
-            if self.no_renewal {
+            if self.no_renewal && c.renewal.is_some() {
                 c = c.without_renewal();
                 n += "-no-renewal";
             }

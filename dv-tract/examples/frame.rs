@@ -24,7 +24,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let h: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(480);
     let frames: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(3);
     let b = Bundle::load(bundle)?;
-    let config = b.default_preset().config();
+    let config = b.default_config();
     let mut p = Pipeline::new(b, Options::default())?;
     let mut rng = dv_tract::dv_core::Pcg32::new(1);
     let tex: Vec<u8> = (0..(w + 20) * h * 3).map(|_| (rng.next_u32() >> 24) as u8).collect();
@@ -37,7 +37,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (li, ri) = (Image::new(w, h, &l), Image::new(w, h, &r));
     println!(
         "{w}x{h}, preset {}, {frames} frames after a warm-up frame",
-        p.bundle().default_preset()
+        p.bundle().default_name()
     );
     let first = p.run(&li, &ri, &config, 0)?;
     println!(

@@ -3,7 +3,7 @@
 
 use crate::error::{Error, Result};
 use crate::graph::{int8_file, Precision};
-use dv_core::config::Preset;
+use dv_core::config::{Config, Preset};
 use dv_core::volume::Recipe;
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
@@ -91,6 +91,11 @@ pub struct Manifest {
     pub pad_multiple: usize,
     /// The sampler preset chosen on validation data.
     pub default_preset: String,
+    /// Whether the default runs the preset's volume renewal (optional, default `true`): a
+    /// bundle whose network does better without it on validation data says `false`, and the
+    /// default is then the preset without renewal (`dv --no-renewal`).
+    #[serde(default = "renewal_on")]
+    pub default_renewal: bool,
     /// Training iterations of the shipped weights (informational).
     #[serde(default)]
     pub trained_iterations: u64,
@@ -121,6 +126,21 @@ pub struct Bundle {
 
 pub(crate) fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn renewal_on() -> bool {
+    true
+}
+
+/// A `model.toml` parse error with the line it is on, so a wrong value names its key.
+fn manifest_error(text: &str, e: &toml::de::Error) -> Error {
+    let Some(span) = e.span() else {
+        return Error::Manifest(e.message().to_string());
+    };
+    // `get`: a span off a char boundary must not panic (it counts as line 1 then).
+    let line = text.get(..span.start).unwrap_or("").matches('\n').count() + 1;
+    let src = text.lines().nth(line - 1).unwrap_or("").trim();
+    Error::Manifest(format!("line {line} (`{src}`): {}", e.message()))
 }
 
 impl Bundle {
@@ -213,13 +233,13 @@ impl Bundle {
             .ok_or_else(|| Error::MissingFile("model.toml".into()))?;
         let text = std::str::from_utf8(toml_bytes).map_err(|_| Error::Manifest("not UTF-8".into()))?;
         // Check the format first, so a future bundle says so instead of "missing field".
-        let raw: toml::Table = toml::from_str(text).map_err(|e| Error::Manifest(e.message().to_string()))?;
+        let raw: toml::Table = toml::from_str(text).map_err(|e| manifest_error(text, &e))?;
         match raw.get("format").and_then(|v| v.as_integer()) {
             Some(1) => {}
             Some(f) => return Err(Error::UnsupportedFormat(f)),
             None => return Err(Error::Manifest("missing integer `format`".into())),
         }
-        let manifest: Manifest = toml::from_str(text).map_err(|e| Error::Manifest(e.message().to_string()))?;
+        let manifest: Manifest = toml::from_str(text).map_err(|e| manifest_error(text, &e))?;
         Self::check_sizes(&manifest)?;
         let preset: Preset = manifest
             .default_preset
@@ -361,6 +381,27 @@ impl Bundle {
     /// The bundle's default sampler preset.
     pub fn default_preset(&self) -> Preset {
         self.preset
+    }
+
+    /// The bundle's default sampler configuration: [`Bundle::default_preset`]'s, without
+    /// renewal when the manifest's `default_renewal` is `false`.
+    pub fn default_config(&self) -> Config {
+        let c = self.preset.config();
+        if self.manifest.default_renewal {
+            c
+        } else {
+            c.without_renewal()
+        }
+    }
+
+    /// The name of [`Bundle::default_config`]: the preset's, with `-no-renewal` when off.
+    pub fn default_name(&self) -> String {
+        let name = self.preset.name();
+        if self.manifest.default_renewal {
+            name.to_string()
+        } else {
+            format!("{name}-no-renewal")
+        }
     }
 
     /// `b(t)` rows for all `T`.

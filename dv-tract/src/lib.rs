@@ -8,7 +8,7 @@
 //! ```no_run
 //! use dv_tract::{Bundle, Image, Options, Pipeline};
 //! let bundle = Bundle::load("models/bundle")?;
-//! let config = bundle.default_preset().config();
+//! let config = bundle.default_config();
 //! let mut pipeline = Pipeline::new(bundle, Options::default())?;
 //! let (w, h) = (320, 128);
 //! let (left, right) = (vec![0u8; w * h * 3], vec![0u8; w * h * 3]);

@@ -179,7 +179,7 @@ fn bad_inputs_are_refused_before_work() {
         },
     )
     .unwrap();
-    let cfg = p.bundle().default_preset().config();
+    let cfg = p.bundle().default_config();
     let px = vec![0u8; 64 * 32 * 3];
     let a = Image::new(64, 32, &px);
     let b = Image::new(32, 64, &px);
@@ -283,4 +283,39 @@ fn int8_uses_each_graphs_int8_variant_where_the_bundle_has_one() {
         .err()
         .expect("int8 without int8 graphs");
     assert!(matches!(&e, Error::Input(m) if m.contains("no int8 graphs")), "{e:?}");
+}
+
+#[test]
+fn default_renewal_switches_the_default_presets_renewal() {
+    let set = |v: Option<&str>| {
+        with_toml(|t| {
+            let kept: Vec<&str> = t.lines().filter(|l| !l.starts_with("default_renewal")).collect();
+            let mut t = kept.join("\n") + "\n";
+            if let Some(v) = v {
+                t = t.replacen(
+                    "default_preset = ",
+                    &format!("default_renewal = {v}\ndefault_preset = "),
+                    1,
+                );
+            }
+            t
+        })
+    };
+    // Absent (bundles before session 20): the preset as the paper gives it.
+    let on = Bundle::from_files(set(None)).unwrap();
+    assert!(on.manifest().default_renewal);
+    assert_eq!(on.default_config(), on.default_preset().config());
+    assert_eq!(on.default_name(), on.default_preset().name());
+    assert!(on.default_config().renewal.is_some(), "the shipped preset renews");
+    let off = Bundle::from_files(set(Some("false"))).unwrap();
+    assert_eq!(off.default_config(), off.default_preset().config().without_renewal());
+    assert_eq!(
+        off.default_name(),
+        format!("{}-no-renewal", off.default_preset().name())
+    );
+    let e = Bundle::from_files(set(Some("\"no\""))).expect_err("a string");
+    assert!(
+        matches!(&e, Error::Manifest(m) if m.contains("default_renewal")),
+        "{e:?}"
+    );
 }

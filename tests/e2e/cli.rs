@@ -5,7 +5,7 @@
 
 use dv_tests::{bundle_dir, read_pfm, root};
 use dv_tract::dv_core::metrics::{evaluate, Mean};
-use dv_tract::dv_core::Preset;
+use dv_tract::dv_core::Config;
 use dv_tract::{Bundle, Image, Options, Pipeline};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -46,20 +46,22 @@ fn rgb(p: &Path) -> (usize, usize, Vec<u8>) {
     (im.width() as usize, im.height() as usize, im.into_raw())
 }
 
-/// The shipped bundle's default sampler preset (what `dv` runs without `--preset`).
-fn default_preset() -> Preset {
-    Bundle::load(bundle_dir()).expect("bundle").default_preset()
+/// The shipped bundle's default method name and sampler configuration (what `dv` runs
+/// without `--preset`).
+fn default_method() -> (String, Config) {
+    let b = Bundle::load(bundle_dir()).expect("bundle");
+    (b.default_name(), b.default_config())
 }
 
 /// `dv-tract` run directly on a pair (the reference the binary must equal).
-fn direct(left: &Path, right: &Path, preset: Option<Preset>, seed: u64) -> Vec<f32> {
+fn direct(left: &Path, right: &Path, config: Option<Config>, seed: u64) -> Vec<f32> {
     let bundle = Bundle::load(bundle_dir()).expect("bundle");
     let mut p = Pipeline::new(bundle, Options::default()).expect("pipeline");
     let ((w, h, l), (_, _, r)) = (rgb(left), rgb(right));
     let (li, ri) = (Image::new(w, h, &l), Image::new(w, h, &r));
-    match preset {
+    match config {
         None => p.run_base(&li, &ri).expect("base").disparity,
-        Some(pr) => p.run(&li, &ri, &pr.config(), seed).expect("run").disparity,
+        Some(c) => p.run(&li, &ri, &c, seed).expect("run").disparity,
     }
 }
 
@@ -126,7 +128,7 @@ fn infer_pfm_equals_dv_tract_bit_for_bit_and_png_is_kitti() {
     let two = t.path().join("two.pfm");
     ok(&["infer", s(&l), s(&r), "-o", s(&two), "--threads", "2"]);
     let (w, h, d) = read_pfm(&pfm);
-    let want = direct(&l, &r, Some(default_preset()), 0);
+    let want = direct(&l, &r, Some(default_method().1), 0);
     assert_eq!((w, h), (160, 64));
     assert_eq!(
         d, want,
@@ -297,7 +299,7 @@ fn eval_json_equals_dv_tract_and_compare_runs_three_methods() {
         s(&maps),
     ]);
     let text = String::from_utf8_lossy(&o.stdout);
-    let preset = default_preset().name();
+    let (preset, _) = default_method();
     for m in ["== base", "== no-iteration", &format!("== {preset}"), "mean of 1"] {
         assert!(text.contains(m), "{m} missing:\n{text}");
     }
@@ -362,7 +364,7 @@ fn model_info_check_convert_and_nnef_inference() {
     // NNEF graphs, where the skip conv is a matrix product); both within rounding of the
     // in-process pipeline.
     let (l, r, _) = frame(0);
-    let want = direct(&l, &r, Some(default_preset()), 0);
+    let want = direct(&l, &r, Some(default_method().1), 0);
     for layers in [&["--layers-in-graph"][..], &[]] {
         let onnx = t.path().join("o.pfm");
         ok(&[&["infer", s(&l), s(&r), "-o", s(&onnx)][..], layers].concat());
@@ -438,7 +440,7 @@ fn bench_reports_every_stage() {
             r["sampler_outside_ms"].as_f64().unwrap(),
         );
         assert!(regress <= sampler_outside + 1e-3, "{r}");
-        assert_eq!(r["passes"], default_preset().config().steps);
+        assert_eq!(r["passes"], default_method().1.steps);
         assert!(r["peak_rss_mb"].as_f64().unwrap() > 1.0);
         // By default a frame this small may keep its freed tensors with float graphs (its
         // estimate leaves almost all of the 150 MB peak), never with int8 ones.
