@@ -38,9 +38,11 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import ort_compare  # noqa: E402  (same directory)
 from models import metrics, net, report, sgbm, synth  # noqa: E402
 
-# (label, dv eval arguments): base, every preset, then the paper's ablations (Table 5 / 6).
+# (label, dv eval arguments): base, the bundle's default, every preset, then the paper's
+# ablations (Table 5 / 6).
 METHODS = [
     ("base", ["--preset", "base"]),
+    ("bundle default", []),  # what `dv` runs without options (`dv model info` names it)
     ("acvnet-sceneflow", ["--preset", "acvnet-sceneflow"]),
     ("pcwnet-kitti12", ["--preset", "pcwnet-kitti12"]),
     ("igev-kitti15", ["--preset", "igev-kitti15"]),

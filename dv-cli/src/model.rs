@@ -69,7 +69,7 @@ fn info(b: &Bundle) {
         m.volume.cat_features
     );
     println!("pad multiple     {}", m.pad_multiple);
-    println!("default preset   {}", b.default_name());
+    println!("default          {} (preset {})", b.default_name(), b.default_preset());
     let presets: Vec<&str> = dv_tract::dv_core::Preset::ALL.iter().map(|p| p.name()).collect();
     println!("presets          base, {}", presets.join(", "));
     let int8 = b.int8_graphs();

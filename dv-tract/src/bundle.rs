@@ -96,6 +96,10 @@ pub struct Manifest {
     /// default is then the preset without renewal (`dv --no-renewal`).
     #[serde(default = "renewal_on")]
     pub default_renewal: bool,
+    /// Optional: the default is the paper's step ablation of the `acvnet-sceneflow` schedule
+    /// with this many steps (`dv --steps`; 1 to 32; only with that preset).
+    #[serde(default)]
+    pub default_steps: Option<usize>,
     /// Training iterations of the shipped weights (informational).
     #[serde(default)]
     pub trained_iterations: u64,
@@ -122,6 +126,7 @@ pub struct Bundle {
     files: BTreeMap<String, Vec<u8>>,
     time_bias: Vec<[f32; LEVELS]>,
     preset: Preset,
+    default: Config,
 }
 
 pub(crate) fn hex(bytes: &[u8]) -> String {
@@ -245,6 +250,22 @@ impl Bundle {
             .default_preset
             .parse()
             .map_err(|_| Error::Inconsistent(format!("unknown default_preset `{}`", manifest.default_preset)))?;
+        let default = match manifest.default_steps {
+            None => preset.config(),
+            Some(s) if preset == Preset::AcvnetSceneflow => Config::ablation_steps(s)
+                .map_err(|_| Error::Inconsistent(format!("default_steps = {s}: use 1 to 32")))?,
+            Some(_) => {
+                return Err(Error::Inconsistent(format!(
+                    "default_steps applies to the acvnet-sceneflow schedule only, not `{}`",
+                    manifest.default_preset
+                )))
+            }
+        };
+        let default = if manifest.default_renewal {
+            default
+        } else {
+            default.without_renewal()
+        };
         let g = &manifest.graphs;
         let mut named = vec![manifest.time_bias.file.clone()];
         for spec in [&g.encoder, &g.base_aggregator, &g.aggregator] {
@@ -283,6 +304,7 @@ impl Bundle {
             files,
             time_bias,
             preset,
+            default,
         })
     }
 
@@ -383,25 +405,24 @@ impl Bundle {
         self.preset
     }
 
-    /// The bundle's default sampler configuration: [`Bundle::default_preset`]'s, without
-    /// renewal when the manifest's `default_renewal` is `false`.
+    /// The bundle's default sampler configuration: [`Bundle::default_preset`]'s, or with
+    /// `default_steps` the step ablation of its schedule ([`Config::ablation_steps`]), without
+    /// renewal when `default_renewal` is `false`.
     pub fn default_config(&self) -> Config {
-        let c = self.preset.config();
-        if self.manifest.default_renewal {
-            c
-        } else {
-            c.without_renewal()
-        }
+        self.default.clone()
     }
 
-    /// The name of [`Bundle::default_config`]: the preset's, with `-no-renewal` when off.
+    /// The name of [`Bundle::default_config`], as `dv` names the same options: the preset's
+    /// (or `N-steps`), with `-no-renewal` when renewal is off.
     pub fn default_name(&self) -> String {
-        let name = self.preset.name();
-        if self.manifest.default_renewal {
-            name.to_string()
-        } else {
-            format!("{name}-no-renewal")
+        let mut name = match self.manifest.default_steps {
+            Some(s) => format!("{s}-steps"),
+            None => self.preset.name().to_string(),
+        };
+        if !self.manifest.default_renewal {
+            name += "-no-renewal";
         }
+        name
     }
 
     /// `b(t)` rows for all `T`.

@@ -286,36 +286,49 @@ fn int8_uses_each_graphs_int8_variant_where_the_bundle_has_one() {
 }
 
 #[test]
-fn default_renewal_switches_the_default_presets_renewal() {
-    let set = |v: Option<&str>| {
+fn default_renewal_and_steps_shape_the_default_config() {
+    use dv_tract::dv_core::{Config, Preset};
+    // The manifest with `preset` as default_preset and `extra` lines instead of its own
+    // default_renewal / default_steps.
+    let set = |preset: &str, extra: &str| {
         with_toml(|t| {
-            let kept: Vec<&str> = t.lines().filter(|l| !l.starts_with("default_renewal")).collect();
-            let mut t = kept.join("\n") + "\n";
-            if let Some(v) = v {
-                t = t.replacen(
-                    "default_preset = ",
-                    &format!("default_renewal = {v}\ndefault_preset = "),
-                    1,
-                );
-            }
-            t
+            let kept: Vec<String> = t
+                .lines()
+                .filter(|l| !l.starts_with("default_renewal") && !l.starts_with("default_steps"))
+                .map(|l| match l.starts_with("default_preset = ") {
+                    true => format!("default_preset = \"{preset}\"\n{extra}"),
+                    false => l.to_string(),
+                })
+                .collect();
+            kept.join("\n") + "\n"
         })
     };
-    // Absent (bundles before session 20): the preset as the paper gives it.
-    let on = Bundle::from_files(set(None)).unwrap();
+    let acv = Preset::AcvnetSceneflow;
+    // Neither key (bundles before session 20): the preset as the paper gives it.
+    let on = Bundle::from_files(set("igev-kitti15", "")).unwrap();
     assert!(on.manifest().default_renewal);
-    assert_eq!(on.default_config(), on.default_preset().config());
-    assert_eq!(on.default_name(), on.default_preset().name());
-    assert!(on.default_config().renewal.is_some(), "the shipped preset renews");
-    let off = Bundle::from_files(set(Some("false"))).unwrap();
-    assert_eq!(off.default_config(), off.default_preset().config().without_renewal());
+    assert_eq!(on.default_config(), Preset::IgevKitti15.config());
+    assert_eq!(on.default_name(), "igev-kitti15");
+    let off = Bundle::from_files(set("igev-kitti15", "default_renewal = false")).unwrap();
+    assert_eq!(off.default_config(), Preset::IgevKitti15.config().without_renewal());
+    assert_eq!(off.default_name(), "igev-kitti15-no-renewal");
+    let three = Bundle::from_files(set(acv.name(), "default_steps = 3\ndefault_renewal = false")).unwrap();
     assert_eq!(
-        off.default_name(),
-        format!("{}-no-renewal", off.default_preset().name())
+        three.default_config(),
+        Config::ablation_steps(3).unwrap().without_renewal()
     );
-    let e = Bundle::from_files(set(Some("\"no\""))).expect_err("a string");
+    assert_eq!(three.default_name(), "3-steps-no-renewal");
+
+    let e = Bundle::from_files(set(acv.name(), "default_renewal = \"no\"")).expect_err("a string");
     assert!(
         matches!(&e, Error::Manifest(m) if m.contains("default_renewal")),
         "{e:?}"
     );
+    for (preset, extra) in [("igev-kitti15", "default_steps = 3"), (acv.name(), "default_steps = 0")] {
+        let e = Bundle::from_files(set(preset, extra)).expect_err(extra);
+        assert!(
+            matches!(&e, Error::Inconsistent(m) if m.contains("default_steps")),
+            "{extra}: {e:?}"
+        );
+    }
 }
