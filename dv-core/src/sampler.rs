@@ -173,8 +173,12 @@ impl<'b, const L: usize> Sampler<'b, L> {
             let full = every_step_full || weight != 0.0 || step.update.is_none();
             let pixels = if full { Pixels::All } else { Pixels::Centres };
             let n = pixels.len(grid);
-            let (d, u) = (&mut ws.step_disparity[..n], &mut ws.uncertainty[..n]);
-            agg.regress::<L>(ws.cost, grid, pixels, d, Some(u))?;
+            // A step's uncertainty feeds renewal, the observer and (last step) the output;
+            // without those it is not computed (~a quarter of a full regression).
+            let with_u = every_step_full || cfg.renewal.is_some() || step.update.is_none();
+            let d = &mut ws.step_disparity[..n];
+            let u = with_u.then_some(&mut ws.uncertainty[..n]);
+            agg.regress::<L>(ws.cost, grid, pixels, d, u)?;
             let d = Map::new("step disparity", &ws.step_disparity[..n], pixels, grid)?;
             if let Some(r) = &cfg.renewal {
                 let u = Map::new("uncertainty", &ws.uncertainty[..n], pixels, grid)?;

@@ -313,15 +313,38 @@ impl<A: dv_core::Aggregator> dv_core::Aggregator for Recording<A> {
 fn centre_only_steps_change_no_bit() {
     use Pixels::{All, Centres};
     let frame = Frame::new(4, 6);
+    let acv = Preset::AcvnetSceneflow;
     let cases = [
-        (Preset::AcvnetSceneflow, vec![All, Centres, Centres, Centres, All, All]),
-        (Preset::PcwnetKitti12, vec![All, Centres, Centres, All]),
-        (Preset::IgevKitti15, vec![All, All, All]),
-        (Preset::Paper, vec![All, Centres, Centres, Centres, All, All]),
-        (Preset::NoIteration, vec![All]),
+        (
+            acv.to_string(),
+            acv.config(),
+            vec![All, Centres, Centres, Centres, All, All],
+        ),
+        (
+            "pcwnet".into(),
+            Preset::PcwnetKitti12.config(),
+            vec![All, Centres, Centres, All],
+        ),
+        ("igev".into(), Preset::IgevKitti15.config(), vec![All, All, All]),
+        (
+            "paper".into(),
+            Preset::Paper.config(),
+            vec![All, Centres, Centres, Centres, All, All],
+        ),
+        ("no-iteration".into(), Preset::NoIteration.config(), vec![All]),
+        // Without renewal only the last step's uncertainty is asked for (it is the output's).
+        (
+            "acvnet without renewal".into(),
+            acv.config().without_renewal(),
+            vec![All, Centres, Centres, Centres, All, All],
+        ),
+        (
+            "3 steps without renewal".into(),
+            Config::ablation_steps(3).unwrap().without_renewal(),
+            vec![All, Centres, All, All],
+        ),
     ];
-    for (preset, want) in cases {
-        let config = preset.config();
+    for (preset, config, want) in cases {
         let sampler = Sampler::<L>::new(config.clone(), TimeBias::new(&frame.bias).unwrap()).unwrap();
         let go = |observe: bool| {
             let mut toy = Toy::new(frame.field());
@@ -347,16 +370,20 @@ fn centre_only_steps_change_no_bit() {
         };
         let ((fast, layouts, with_u), (observed, every, _)) = (go(false), go(true));
         assert_eq!(layouts, want, "{preset}: layouts");
-        // The base's uncertainty feeds nothing; every step's does (renewal, the output).
+        // The base's uncertainty feeds nothing; every step's does with renewal, the last
+        // step's always (the output).
         let has_base = config.needs_base();
-        let want_u: Vec<bool> = (0..want.len()).map(|i| !(has_base && i == 0)).collect();
+        let last = want.len() - 1;
+        let want_u: Vec<bool> = (0..want.len())
+            .map(|i| !(has_base && i == 0) && (config.renewal.is_some() || i == last))
+            .collect();
         assert_eq!(with_u, want_u, "{preset}: uncertainty requests");
         assert!(every.iter().all(|&p| p == All), "{preset}: observed run");
         assert_eq!(fast, observed, "{preset}: outputs differ");
         let reliable = &fast[3];
         let kept = reliable.iter().filter(|&&r| r != 0).count();
         assert!(
-            preset == Preset::NoIteration || (0 < kept && kept < reliable.len()),
+            config.renewal.is_none() || (0 < kept && kept < reliable.len()),
             "{preset}: {kept} reliable"
         );
     }
