@@ -99,8 +99,9 @@ impl<'b, const L: usize> Sampler<'b, L> {
     /// Runs one frame; the result is in `ws` ([`Workspace::disparity`], [`Workspace::uncertainty`]).
     ///
     /// Steps whose full-resolution disparity nothing uses (integration weight 0, not the last)
-    /// are regressed at the cell centres only ([`Pixels::Centres`]); the result is
-    /// bit-identical to [`Sampler::run_observed`]'s.
+    /// are regressed at the cell centres only ([`Pixels::Centres`]), and without renewal only
+    /// the last step's uncertainty is computed; the result is bit-identical to
+    /// [`Sampler::run_observed`]'s.
     pub fn run<A: Aggregator, N: NoiseSource>(
         &self,
         volume: &VolumeView<'_>,
