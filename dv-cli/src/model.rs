@@ -72,18 +72,19 @@ fn info(b: &Bundle) {
     println!("default          {} (preset {})", b.default_name(), b.default_preset());
     let presets: Vec<&str> = dv_tract::dv_core::Preset::ALL.iter().map(|p| p.name()).collect();
     println!("presets          base, {}", presets.join(", "));
+    // Name the graphs int8 leaves in f32, if any.
     let int8 = b.int8_graphs();
-    let int8 = match int8.len() {
-        0 => String::new(),
-        3 => ", int8".to_string(),
-        _ => {
-            let f32_only: Vec<&str> = [&m.graphs.encoder, &m.graphs.base_aggregator, &m.graphs.aggregator]
-                .into_iter()
-                .map(|g| g.file.as_str())
-                .filter(|f| !int8.contains(f))
-                .collect();
-            format!(", int8 ({}; {} runs f32)", int8.join(", "), f32_only.join(", "))
-        }
+    let f32_only: Vec<&str> = m
+        .graphs
+        .all()
+        .into_iter()
+        .map(|g| g.file.as_str())
+        .filter(|f| !int8.contains(f))
+        .collect();
+    let int8 = match (int8.is_empty(), f32_only.is_empty()) {
+        (true, _) => String::new(),
+        (false, true) => ", int8".to_string(),
+        (false, false) => format!(", int8 ({}; {} runs f32)", int8.join(", "), f32_only.join(", ")),
     };
     println!("precisions       f32, f16{int8}");
     println!("files");

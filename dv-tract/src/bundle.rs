@@ -61,6 +61,13 @@ pub struct Graphs {
     pub aggregator: GraphSpec,
 }
 
+impl Graphs {
+    /// The three, in the order encoder, base aggregator, aggregator.
+    pub fn all(&self) -> [&GraphSpec; 3] {
+        [&self.encoder, &self.base_aggregator, &self.aggregator]
+    }
+}
+
 /// Where `b(t)` lives.
 #[derive(Debug, Clone, Deserialize)]
 pub struct TimeBiasSpec {
@@ -266,9 +273,8 @@ impl Bundle {
         } else {
             default.without_renewal()
         };
-        let g = &manifest.graphs;
         let mut named = vec![manifest.time_bias.file.clone()];
-        for spec in [&g.encoder, &g.base_aggregator, &g.aggregator] {
+        for spec in manifest.graphs.all() {
             if manifest.sizes.is_empty() {
                 named.push(spec.file.clone());
             }
@@ -474,8 +480,9 @@ impl Bundle {
     /// The manifest's graph files (encoder, base aggregator, aggregator) that have an int8
     /// variant in the bundle.
     pub fn int8_graphs(&self) -> Vec<&str> {
-        let g = &self.manifest.graphs;
-        [&g.encoder, &g.base_aggregator, &g.aggregator]
+        self.manifest
+            .graphs
+            .all()
             .into_iter()
             .map(|spec| spec.file.as_str())
             .filter(|f| self.files.contains_key(&int8_file(f)))
