@@ -204,32 +204,7 @@ pub fn bench(a: BenchArgs) -> Result<ExitCode> {
                 "--threads",
                 &t.to_string(),
             ]);
-            cmd.args([
-                "--seed",
-                &a.model.seed.to_string(),
-                "--memory-limit",
-                &a.model.memory_limit.to_string(),
-                "--retain",
-                &a.model.retain.to_string(),
-            ]);
-            if a.model.layers_in_graph {
-                cmd.arg("--layers-in-graph");
-            }
-            if a.model.keep_heap {
-                cmd.arg("--keep-heap");
-            }
-            if a.model.small_pages {
-                cmd.arg("--small-pages");
-            }
-            if let Some(m) = &a.model.model {
-                cmd.arg("--model").arg(m);
-            }
-            if let Some(pr) = &a.model.preset {
-                cmd.args(["--preset", pr]);
-            }
-            if let Some(s) = a.model.steps {
-                cmd.args(["--steps", &s.to_string()]);
-            }
+            cmd.args(a.model.child_args());
             let out = cmd.output().context("cannot run the benchmark child")?;
             let text = String::from_utf8_lossy(&out.stdout);
             let parsed = out

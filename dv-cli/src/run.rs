@@ -176,6 +176,38 @@ impl ModelArgs {
         Ok(b)
     }
 
+    /// These options as command-line arguments, for a child process that must run the same
+    /// model and method (`dv bench` runs each setting in its own; precision and threads are
+    /// the caller's).
+    pub fn child_args(&self) -> Vec<std::ffi::OsString> {
+        let mut v: Vec<std::ffi::OsString> = Vec::new();
+        let mut pair = |k: &str, val: String| v.extend([k.into(), val.into()]);
+        pair("--seed", self.seed.to_string());
+        pair("--memory-limit", self.memory_limit.to_string());
+        pair("--retain", self.retain.to_string());
+        if let Some(p) = &self.preset {
+            pair("--preset", p.clone());
+        }
+        if let Some(s) = self.steps {
+            pair("--steps", s.to_string());
+        }
+        if let Some(d) = self.max_disp {
+            pair("--max-disp", d.to_string());
+        }
+        let flags = [
+            (self.no_renewal, "--no-renewal"),
+            (self.no_integration, "--no-integration"),
+            (self.layers_in_graph, "--layers-in-graph"),
+            (self.keep_heap, "--keep-heap"),
+            (self.small_pages, "--small-pages"),
+        ];
+        v.extend(flags.iter().filter(|f| f.0).map(|f| f.1.into()));
+        if let Some(m) = &self.model {
+            v.extend(["--model".into(), m.clone().into_os_string()]);
+        }
+        v
+    }
+
     /// The method these options name, with the bundle's default ([`Bundle::default_config`]) as fallback.
     pub fn method(&self, bundle: &Bundle) -> Result<Method> {
         // `--steps N` alone is the paper's step ablation of the acvnet-sceneflow schedule,
@@ -209,7 +241,7 @@ impl ModelArgs {
                 c = c.without_renewal();
                 n += "-no-renewal";
             }
-            if self.no_integration {
+            if self.no_integration && c.integrates() {
                 c = c.without_integration();
                 n += "-no-integration";
             }

@@ -113,6 +113,14 @@ impl Config {
         self
     }
 
+    /// Whether dense integration mixes anything into the last step's `d` (a weight other
+    /// than the last is non-zero).
+    pub fn integrates(&self) -> bool {
+        self.weights
+            .split_last()
+            .is_some_and(|(_, rest)| rest.iter().any(|w| *w != 0.0))
+    }
+
     /// The same configuration without dense integration: the last step's `d` alone.
     pub fn without_integration(mut self) -> Config {
         for w in self.weights.iter_mut() {

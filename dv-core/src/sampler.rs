@@ -143,18 +143,27 @@ impl<'b, const L: usize> Sampler<'b, L> {
         let cfg = &self.config;
         let has_base = cfg.needs_base();
         let maxdisp = regress::maxdisp(L);
+        // The start's reduction and renewal read the base at the cell centres; only
+        // integration (and the observer's caller, through `base_disparity`) reads every pixel.
+        let base_pixels = if every_step_full || cfg.weights[0] != 0.0 {
+            Pixels::All
+        } else {
+            Pixels::Centres
+        };
+        let nb = base_pixels.len(grid);
+        ws.base_full = has_base && base_pixels == Pixels::All;
         if has_base {
             agg.base(volume, ws.cost).map_err(SampleError::Aggregator)?;
             finite("base cost", ws.cost)?;
             // The base's uncertainty feeds nothing (renewal tests each step's own).
-            agg.regress::<L>(ws.cost, grid, Pixels::All, ws.base, None)?;
-            twohot::reduce(
-                Map::all("base disparity", ws.base, grid)?,
-                grid,
-                maxdisp,
-                ws.reduced_base,
-            )?;
-            integrate::accumulate(ws.output, ws.base, cfg.weights[0], true)?;
+            agg.regress::<L>(ws.cost, grid, base_pixels, &mut ws.base[..nb], None)?;
+            let base = Map::new("base disparity", &ws.base[..nb], base_pixels, grid)?;
+            twohot::reduce(base, grid, maxdisp, ws.reduced_base)?;
+            if ws.base_full {
+                integrate::accumulate(ws.output, ws.base, cfg.weights[0], true)?;
+            } else {
+                ws.output.fill(0.0); // `0·d_base` (a regressed disparity is never negative)
+            }
         }
         match cfg.start {
             Start::TwoHotBase => twohot::encode(ws.reduced_base, L, true, ws.state)?,
@@ -183,7 +192,7 @@ impl<'b, const L: usize> Sampler<'b, L> {
             let d = Map::new("step disparity", &ws.step_disparity[..n], pixels, grid)?;
             if let Some(r) = &cfg.renewal {
                 let u = Map::new("uncertainty", &ws.uncertainty[..n], pixels, grid)?;
-                let base = Map::all("base disparity", ws.base, grid)?;
+                let base = Map::new("base disparity", &ws.base[..nb], base_pixels, grid)?;
                 renewal::update_reliable(d, base, u, grid, r, ws.reliable)?;
             }
             if full {

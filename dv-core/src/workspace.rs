@@ -18,6 +18,9 @@ pub struct Workspace<'a, const L: usize> {
     pub(crate) reduced_base: &'a mut [f32],
     pub(crate) reliable: &'a mut [f32],
     pub(crate) base: &'a mut [f32],
+    /// Whether the last run regressed the base at every pixel (else at the cell centres, or
+    /// not at all).
+    pub(crate) base_full: bool,
     pub(crate) step_disparity: &'a mut [f32],
     pub(crate) uncertainty: &'a mut [f32],
     pub(crate) output: &'a mut [f32],
@@ -71,6 +74,7 @@ impl<'a, const L: usize> Workspace<'a, L> {
             reduced_base,
             reliable,
             base,
+            base_full: false,
             step_disparity,
             uncertainty,
             output,
@@ -92,9 +96,13 @@ impl<'a, const L: usize> Workspace<'a, L> {
         self.uncertainty
     }
 
-    /// The base network's disparity of the last run (when the configuration needed it).
-    pub fn base_disparity(&self) -> &[f32] {
-        self.base
+    /// The base network's full-resolution disparity of the last run, when it was computed:
+    /// [`Sampler::run`](crate::Sampler::run) regresses the base at every pixel only when
+    /// integration weighs it (the start and renewal read the cell centres alone), and
+    /// [`Sampler::run_observed`](crate::Sampler::run_observed) whenever the configuration
+    /// uses the base. `None` otherwise.
+    pub fn base_disparity(&self) -> Option<&[f32]> {
+        self.base_full.then_some(&*self.base)
     }
 
     /// The reliability mask of the last run (`h·w`, 1.0 = reliable).

@@ -48,7 +48,8 @@ fn run(frame: &Frame, toy: &mut Toy, config: &Config, seed: u64) -> (Vec<f32>, V
             steps.push(r.disparity.to_vec())
         })
         .unwrap();
-    (ws.disparity().to_vec(), steps, ws.base_disparity().to_vec())
+    let base = ws.base_disparity().map(<[f32]>::to_vec).unwrap_or_default();
+    (ws.disparity().to_vec(), steps, base)
 }
 
 /// Disparity (px) a cost peaked at bin `b` regresses to: bin k sits at 4k + 1.5.
@@ -183,7 +184,7 @@ fn renewal_resets_exactly_the_failing_cells() {
         })
         .unwrap();
     assert_eq!(replay.remaining(), 0, "exactly the documented draws were consumed");
-    let base = ws.base_disparity().to_vec();
+    let base = ws.base_disparity().expect("an observed run keeps the base").to_vec();
     let (d, u, reliable, _) = &seen[0];
     let width = grid.width();
     let mut n_fail = 0;
@@ -343,6 +344,20 @@ fn centre_only_steps_change_no_bit() {
             Config::ablation_steps(3).unwrap().without_renewal(),
             vec![All, Centres, All, All],
         ),
+        // Without integration the base too is read at the centres only (start and renewal).
+        (
+            "acvnet without integration".into(),
+            acv.config().without_integration(),
+            vec![Centres, Centres, Centres, Centres, Centres, All],
+        ),
+        (
+            "3 steps without renewal or integration".into(),
+            Config::ablation_steps(3)
+                .unwrap()
+                .without_renewal()
+                .without_integration(),
+            vec![Centres, Centres, Centres, All],
+        ),
     ];
     for (preset, config, want) in cases {
         let sampler = Sampler::<L>::new(config.clone(), TimeBias::new(&frame.bias).unwrap()).unwrap();
@@ -365,11 +380,25 @@ fn centre_only_steps_change_no_bit() {
             }
             .unwrap();
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            let out = [ws.disparity(), ws.uncertainty(), ws.base_disparity(), ws.reliable()].map(bits);
-            (out, agg.layouts, agg.uncertainty)
+            let out = [ws.disparity(), ws.uncertainty(), ws.reliable()].map(bits);
+            (out, ws.base_disparity().map(bits), agg.layouts, agg.uncertainty)
         };
-        let ((fast, layouts, with_u), (observed, every, _)) = (go(false), go(true));
+        let ((fast, fast_base, layouts, with_u), (observed, observed_base, every, _)) = (go(false), go(true));
         assert_eq!(layouts, want, "{preset}: layouts");
+        // The full-resolution base exists when it was computed, and is the same then.
+        assert_eq!(
+            fast_base.is_some(),
+            want[0] == All && config.needs_base(),
+            "{preset}: base kept"
+        );
+        assert_eq!(
+            observed_base.is_some(),
+            config.needs_base(),
+            "{preset}: observed base kept"
+        );
+        if let Some(b) = &fast_base {
+            assert_eq!(Some(b), observed_base.as_ref(), "{preset}: base differs");
+        }
         // The base's uncertainty feeds nothing; every step's does with renewal, the last
         // step's always (the output).
         let has_base = config.needs_base();
@@ -380,7 +409,7 @@ fn centre_only_steps_change_no_bit() {
         assert_eq!(with_u, want_u, "{preset}: uncertainty requests");
         assert!(every.iter().all(|&p| p == All), "{preset}: observed run");
         assert_eq!(fast, observed, "{preset}: outputs differ");
-        let reliable = &fast[3];
+        let reliable = &fast[2];
         let kept = reliable.iter().filter(|&&r| r != 0).count();
         assert!(
             config.renewal.is_none() || (0 < kept && kept < reliable.len()),

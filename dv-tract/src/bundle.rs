@@ -101,8 +101,13 @@ pub struct Manifest {
     /// Whether the default runs the preset's volume renewal (optional, default `true`): a
     /// bundle whose network does better without it on validation data says `false`, and the
     /// default is then the preset without renewal (`dv --no-renewal`).
-    #[serde(default = "renewal_on")]
+    #[serde(default = "on")]
     pub default_renewal: bool,
+    /// Whether the default integrates the base and earlier steps into its output (optional,
+    /// default `true`); `false` makes the default the last step's disparity alone
+    /// (`dv --no-integration`).
+    #[serde(default = "on")]
+    pub default_integration: bool,
     /// Optional: the default is the paper's step ablation of the `acvnet-sceneflow` schedule
     /// with this many steps (`dv --steps`; 1 to 32; only with that preset).
     #[serde(default)]
@@ -140,7 +145,7 @@ pub(crate) fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-fn renewal_on() -> bool {
+fn on() -> bool {
     true
 }
 
@@ -272,6 +277,11 @@ impl Bundle {
             default
         } else {
             default.without_renewal()
+        };
+        let default = if manifest.default_integration {
+            default
+        } else {
+            default.without_integration()
         };
         let mut named = vec![manifest.time_bias.file.clone()];
         for spec in manifest.graphs.all() {
@@ -413,13 +423,15 @@ impl Bundle {
 
     /// The bundle's default sampler configuration: [`Bundle::default_preset`]'s, or with
     /// `default_steps` the step ablation of its schedule ([`Config::ablation_steps`]), without
-    /// renewal when `default_renewal` is `false`.
+    /// renewal when `default_renewal` is `false`, without dense integration when
+    /// `default_integration` is `false`.
     pub fn default_config(&self) -> Config {
         self.default.clone()
     }
 
     /// The name of [`Bundle::default_config`], as `dv` names the same options: the preset's
-    /// (or `N-steps`), with `-no-renewal` when renewal is off.
+    /// (or `N-steps`), with `-no-renewal` when renewal is off and `-no-integration` when
+    /// integration is.
     pub fn default_name(&self) -> String {
         let mut name = match self.manifest.default_steps {
             Some(s) => format!("{s}-steps"),
@@ -427,6 +439,9 @@ impl Bundle {
         };
         if !self.manifest.default_renewal {
             name += "-no-renewal";
+        }
+        if !self.manifest.default_integration {
+            name += "-no-integration";
         }
         name
     }

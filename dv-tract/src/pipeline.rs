@@ -157,8 +157,10 @@ pub struct Output {
     pub disparity: Vec<f32>,
     /// The last step's uncertainty (pixels).
     pub uncertainty: Vec<f32>,
-    /// The base network's disparity.
-    pub base: Vec<f32>,
+    /// The base network's disparity, when the frame computed it at every pixel: always for
+    /// [`Pipeline::run_base`] and with [`Options::keep_steps`], else only for a configuration
+    /// that integrates it (others read it at the cell centres alone, a quarter of the work).
+    pub base: Option<Vec<f32>>,
     /// Every DDIM step's record, when [`Options::keep_steps`] is set.
     pub steps: Vec<Step>,
     /// Stage timings.
@@ -1260,7 +1262,7 @@ impl Pipeline {
         Ok(Output {
             width,
             height,
-            base: disparity.clone(),
+            base: Some(disparity.clone()),
             disparity,
             uncertainty,
             steps: Vec::new(),
@@ -1333,7 +1335,7 @@ impl Pipeline {
             height: f.crop.1,
             disparity: f.crop(ws.disparity()),
             uncertainty: f.crop(ws.uncertainty()),
-            base: f.crop(ws.base_disparity()),
+            base: ws.base_disparity().map(|b| f.crop(b)),
             steps,
             timings: Timings {
                 total: t_start.elapsed(),

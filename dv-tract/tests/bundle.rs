@@ -286,15 +286,19 @@ fn int8_uses_each_graphs_int8_variant_where_the_bundle_has_one() {
 }
 
 #[test]
-fn default_renewal_and_steps_shape_the_default_config() {
+fn default_renewal_integration_and_steps_shape_the_default_config() {
     use dv_tract::dv_core::{Config, Preset};
     // The manifest with `preset` as default_preset and `extra` lines instead of its own
-    // default_renewal / default_steps.
+    // default_renewal / default_integration / default_steps.
     let set = |preset: &str, extra: &str| {
         with_toml(|t| {
             let kept: Vec<String> = t
                 .lines()
-                .filter(|l| !l.starts_with("default_renewal") && !l.starts_with("default_steps"))
+                .filter(|l| {
+                    !["default_renewal", "default_integration", "default_steps"]
+                        .iter()
+                        .any(|k| l.starts_with(k))
+                })
                 .map(|l| match l.starts_with("default_preset = ") {
                     true => format!("default_preset = \"{preset}\"\n{extra}"),
                     false => l.to_string(),
@@ -306,7 +310,7 @@ fn default_renewal_and_steps_shape_the_default_config() {
     let acv = Preset::AcvnetSceneflow;
     // Neither key (bundles before session 20): the preset as the paper gives it.
     let on = Bundle::from_files(set("igev-kitti15", "")).unwrap();
-    assert!(on.manifest().default_renewal);
+    assert!(on.manifest().default_renewal && on.manifest().default_integration);
     assert_eq!(on.default_config(), Preset::IgevKitti15.config());
     assert_eq!(on.default_name(), "igev-kitti15");
     let off = Bundle::from_files(set("igev-kitti15", "default_renewal = false")).unwrap();
@@ -318,12 +322,26 @@ fn default_renewal_and_steps_shape_the_default_config() {
         Config::ablation_steps(3).unwrap().without_renewal()
     );
     assert_eq!(three.default_name(), "3-steps-no-renewal");
-
-    let e = Bundle::from_files(set(acv.name(), "default_renewal = \"no\"")).expect_err("a string");
-    assert!(
-        matches!(&e, Error::Manifest(m) if m.contains("default_renewal")),
-        "{e:?}"
+    let last = "default_steps = 3\ndefault_renewal = false\ndefault_integration = false";
+    let last = Bundle::from_files(set(acv.name(), last)).unwrap();
+    let want = Config::ablation_steps(3)
+        .unwrap()
+        .without_renewal()
+        .without_integration();
+    assert_eq!(last.default_config(), want);
+    assert!(!want.integrates() && three.default_config().integrates());
+    assert_eq!(last.default_name(), "3-steps-no-renewal-no-integration");
+    let alone = Bundle::from_files(set("igev-kitti15", "default_integration = false")).unwrap();
+    assert_eq!(
+        alone.default_config(),
+        Preset::IgevKitti15.config().without_integration()
     );
+    assert_eq!(alone.default_name(), "igev-kitti15-no-integration");
+
+    for key in ["default_renewal", "default_integration"] {
+        let e = Bundle::from_files(set(acv.name(), &format!("{key} = \"no\""))).expect_err("a string");
+        assert!(matches!(&e, Error::Manifest(m) if m.contains(key)), "{key}: {e:?}");
+    }
     for (preset, extra) in [("igev-kitti15", "default_steps = 3"), (acv.name(), "default_steps = 0")] {
         let e = Bundle::from_files(set(preset, extra)).expect_err(extra);
         assert!(

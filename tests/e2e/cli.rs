@@ -462,6 +462,20 @@ fn bench_reports_every_stage() {
         (&2.into(), &"f32".into()),
         "{one:?}"
     );
+    // Every method option reaches the child that runs the setting (`--no-renewal` and
+    // `--no-integration` once did not).
+    let ablated = bench(&[
+        "--preset",
+        "acvnet-sceneflow",
+        "--no-renewal",
+        "--no-integration",
+        "--seed",
+        "7",
+    ]);
+    assert_eq!(
+        ablated[0]["method"], "acvnet-sceneflow-no-renewal-no-integration",
+        "{ablated:?}"
+    );
     let lists = bench(&["--thread-counts", "1,2", "--precisions", "f32"]);
     let threads: Vec<_> = lists.iter().map(|r| r["threads"].as_u64()).collect();
     assert_eq!(threads, [Some(1), Some(2)], "{lists:?}");

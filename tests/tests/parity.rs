@@ -100,12 +100,13 @@ fn base_and_full_chain_match_pytorch() {
         .expect("run");
     // The reference chain reads the f16-rounded volume, as the pipeline stores it.
     let (_, base) = read_npy("base_disparity");
-    let eb = mean_abs(&out.base, &base);
+    let out_base = out.base.as_deref().expect("the preset integrates the base");
+    let eb = mean_abs(out_base, &base);
     println!("base disparity: mean |diff| = {eb:.2e} px");
     assert!(eb < 1e-3);
     // What the f16 storage itself costs against PyTorch's f32 volume (reported, loosely bounded).
     let (_, base32) = read_npy("base_disparity_f32_volume");
-    let e16 = mean_abs(&out.base, &base32);
+    let e16 = mean_abs(out_base, &base32);
     println!("base disparity against the f32-volume reference: mean |diff| = {e16:.2e} px");
     assert!(e16 < 1e-2);
     for (i, st) in out.steps.iter().enumerate() {
