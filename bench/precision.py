@@ -31,7 +31,8 @@ def main() -> None:
     p.add_argument("--size", default="64x48")
     p.add_argument("--count", type=int, default=3)
     p.add_argument("--precisions", default="f32,f16,int8")
-    p.add_argument("--preset", default="acvnet-sceneflow")
+    p.add_argument("--preset", default="acvnet-sceneflow",
+                   help="a dv preset, or `default` for the bundle's default (what dv runs without one)")
     p.add_argument("--model", help="a bundle folder (default: the one built into dv)")
     a = p.parse_args()
     w, h = (int(v) for v in a.size.split("x"))
@@ -52,7 +53,8 @@ def main() -> None:
             for q in precs:
                 out = os.path.join(tmp, f"{i}_{q}.pfm")
                 model = ["--model", a.model] if a.model else []
-                cmd = [a.dv, "infer", *pair, "-o", out, "--precision", q, "--preset", a.preset, *model]
+                method = [] if a.preset == "default" else ["--preset", a.preset]
+                cmd = [a.dv, "infer", *pair, "-o", out, "--precision", q, *method, *model]
                 r = subprocess.run(cmd, capture_output=True, text=True)
                 if r.returncode != 0:
                     sys.exit(f"dv infer --precision {q}: {r.stderr.strip()}")
