@@ -8,7 +8,7 @@
    ablations) and OpenCV StereoSGBM (3-way, parameters tuned on the validation split by
    ``models.sgbm --tune``, holes filled to full density) on the same pairs.
 2. Speed and memory per size, precision and thread count (``dv bench``, each setting in its own
-   process), the same ONNX graphs in onnxruntime in the same run (ratio per graph), SGBM's time
+   process), the same ONNX graphs in onnxruntime right after each setting (ratio per graph), SGBM's time
    on pairs of the same size, and the graphs' achieved GFLOP/s against the machine's peak.
 3. Plots: EPE against time per frame; one scene after every DDIM step; the filter's entropy per
    step (paper §4.3.1).
@@ -197,13 +197,16 @@ def gflop(w: int, h: int) -> dict:
     return {"encoder": 2 * e / 1e9, "base": 2 * g / 1e9, "pass": 2 * g / 1e9}
 
 
-def dv_bench(a, size: str, precisions: list[str]) -> list[dict]:
-    cmd = [a.dv, "bench", "--size", size, "--runs", str(a.runs), "--precisions", ",".join(precisions)]
-    cmd += ["--thread-counts", ",".join(map(str, a.threads)), "--retain", str(a.retain), "--json"]
+def dv_bench(a, size: str, precision: str, threads: int) -> dict:
+    """One setting of ``dv bench``: called right before onnxruntime times the same setting, so
+    a change in the host's load between the two skews the ratio less than minutes apart."""
+    cmd = [a.dv, "bench", "--size", size, "--runs", str(a.runs), "--precision", precision]
+    cmd += ["--threads", str(threads), "--retain", str(a.retain), "--json"]
     out = subprocess.run(cmd, capture_output=True, text=True)
     if out.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed: {out.stderr.strip()}")
-    return json.loads(out.stdout)["results"]
+    (row,) = json.loads(out.stdout)["results"]
+    return row
 
 
 def sgbm_ms(w: int, h: int, params: dict, threads: int, runs: int) -> float:
@@ -231,7 +234,8 @@ def speed(a, params: dict, mach: dict) -> list[dict]:
         precs = [p for p in a.precisions if p != "int8" or size in a.int8_sizes]
         print(f"\n## speed {size} ({', '.join(precs)}; threads {a.threads})", flush=True)
         flops = gflop(w, h)
-        for r in dv_bench(a, size, precs):
+        for prec, threads in ((p, t) for p in precs for t in a.threads):
+            r = dv_bench(a, size, prec, threads)
             rng = np.random.default_rng(0)
             ort = {}
             suffix = ".int8.onnx" if r["precision"] == "int8" else ".onnx"
