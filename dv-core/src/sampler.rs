@@ -151,12 +151,14 @@ impl<'b, const L: usize> Sampler<'b, L> {
             Pixels::Centres
         };
         let nb = base_pixels.len(grid);
-        ws.base_full = has_base && base_pixels == Pixels::All;
+        // Set once the map is whole: a run that fails leaves no stale base behind.
+        ws.base_full = false;
         if has_base {
             agg.base(volume, ws.cost).map_err(SampleError::Aggregator)?;
             finite("base cost", ws.cost)?;
             // The base's uncertainty feeds nothing (renewal tests each step's own).
             agg.regress::<L>(ws.cost, grid, base_pixels, &mut ws.base[..nb], None)?;
+            ws.base_full = base_pixels == Pixels::All;
             let base = Map::new("base disparity", &ws.base[..nb], base_pixels, grid)?;
             twohot::reduce(base, grid, maxdisp, ws.reduced_base)?;
             if ws.base_full {
