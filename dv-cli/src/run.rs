@@ -4,6 +4,7 @@
 use crate::embedded;
 use crate::io::Rgb;
 use anyhow::{bail, Context, Result};
+use dv_tract::bundle::{ablated_name, steps_name};
 use dv_tract::dv_core::config::{Config, Preset};
 use dv_tract::pipeline::{MAX_SIDE, MIN_SIDE};
 use dv_tract::{Bundle, Image, Options, Output, Pipeline, Precision};
@@ -225,7 +226,7 @@ impl ModelArgs {
                     m.name()
                 );
             }
-            m = Method::Sampler(format!("{s}-steps"), Config::ablation_steps(s as usize)?);
+            m = Method::Sampler(steps_name(s as usize), Config::ablation_steps(s as usize)?);
         }
         self.ablate(m)
     }
@@ -236,16 +237,16 @@ impl ModelArgs {
             let Method::Sampler(n, mut c) = m else {
                 bail!("--no-renewal / --no-integration need a sampler preset, not `base`");
             };
-            let mut n = n;
-            if self.no_renewal && c.renewal.is_some() {
+            // A flag names only what it turns off (the bundle's default may have it off already).
+            let renewal_off = self.no_renewal && c.renewal.is_some();
+            let integration_off = self.no_integration && c.integrates();
+            if renewal_off {
                 c = c.without_renewal();
-                n += "-no-renewal";
             }
-            if self.no_integration && c.integrates() {
+            if integration_off {
                 c = c.without_integration();
-                n += "-no-integration";
             }
-            m = Method::Sampler(n, c);
+            m = Method::Sampler(ablated_name(&n, renewal_off, integration_off), c);
         }
         Ok(m)
     }

@@ -149,6 +149,24 @@ fn on() -> bool {
     true
 }
 
+/// The name `dv` gives the step ablation of the `acvnet-sceneflow` schedule (`dv --steps N`).
+pub fn steps_name(steps: usize) -> String {
+    format!("{steps}-steps")
+}
+
+/// `name` with the suffixes `dv` adds for what its ablation flags turned off: `-no-renewal`,
+/// then `-no-integration`. [`Bundle::default_name`] and `dv`'s flags name alike through it.
+pub fn ablated_name(name: &str, renewal_off: bool, integration_off: bool) -> String {
+    let mut n = name.to_string();
+    if renewal_off {
+        n += "-no-renewal";
+    }
+    if integration_off {
+        n += "-no-integration";
+    }
+    n
+}
+
 /// A `model.toml` parse error with the line it is on, so a wrong value names its key.
 fn manifest_error(text: &str, e: &toml::de::Error) -> Error {
     let Some(span) = e.span() else {
@@ -262,7 +280,7 @@ impl Bundle {
             .default_preset
             .parse()
             .map_err(|_| Error::Inconsistent(format!("unknown default_preset `{}`", manifest.default_preset)))?;
-        let default = match manifest.default_steps {
+        let mut default = match manifest.default_steps {
             None => preset.config(),
             Some(s) if preset == Preset::AcvnetSceneflow => Config::ablation_steps(s)
                 .map_err(|_| Error::Inconsistent(format!("default_steps = {s}: use 1 to 32")))?,
@@ -273,16 +291,12 @@ impl Bundle {
                 )))
             }
         };
-        let default = if manifest.default_renewal {
-            default
-        } else {
-            default.without_renewal()
-        };
-        let default = if manifest.default_integration {
-            default
-        } else {
-            default.without_integration()
-        };
+        if !manifest.default_renewal {
+            default = default.without_renewal();
+        }
+        if !manifest.default_integration {
+            default = default.without_integration();
+        }
         let mut named = vec![manifest.time_bias.file.clone()];
         for spec in manifest.graphs.all() {
             if manifest.sizes.is_empty() {
@@ -433,17 +447,11 @@ impl Bundle {
     /// (or `N-steps`), with `-no-renewal` when renewal is off and `-no-integration` when
     /// integration is.
     pub fn default_name(&self) -> String {
-        let mut name = match self.manifest.default_steps {
-            Some(s) => format!("{s}-steps"),
-            None => self.preset.name().to_string(),
-        };
-        if !self.manifest.default_renewal {
-            name += "-no-renewal";
-        }
-        if !self.manifest.default_integration {
-            name += "-no-integration";
-        }
-        name
+        let m = &self.manifest;
+        let name = m
+            .default_steps
+            .map_or_else(|| self.preset.name().to_string(), steps_name);
+        ablated_name(&name, !m.default_renewal, !m.default_integration)
     }
 
     /// `b(t)` rows for all `T`.
