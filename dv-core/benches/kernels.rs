@@ -1,5 +1,6 @@
 //! criterion benchmarks of the per-frame kernels at 640×480 (grid 120×160, L = 48).
-//! `cargo bench -p dv-core --bench kernels`; ns/pixel = reported time / 307 200.
+//! `cargo bench -p dv-core --bench kernels`; ns/pixel = reported time / 307 200 (for
+//! `regress_centres`, which regresses a quarter of the pixels: / 76 800).
 #![allow(missing_docs)] // criterion_group! generates undocumented items
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
@@ -50,6 +51,16 @@ fn kernels(c: &mut Criterion) {
     let (mut d, mut u) = (vec![0.0; pixels], vec![0.0; pixels]);
     g.bench_function("regress", |b| {
         b.iter(|| regress::regress::<L>(black_box(&cost), grid, &mut d, &mut u).unwrap())
+    });
+    // A step that is not the last (and the base): the cell centres only, the quarter of the
+    // pixels the ×4 reduction reads, without uncertainty. The default's frame does one full
+    // `regress` and three of these.
+    let centres = Pixels::Centres.len(grid);
+    g.bench_function("regress_centres", |b| {
+        b.iter(|| {
+            let rows = 0..Pixels::Centres.rows(grid);
+            regress::regress_rows::<L>(black_box(&cost), grid, Pixels::Centres, rows, &mut d[..centres], None).unwrap()
+        })
     });
     // Disparity alone (the base pass needs no uncertainty).
     g.bench_function("regress_disparity_only", |b| {
