@@ -106,14 +106,16 @@ def main() -> None:
     channels, levels = manifest["channels"], manifest["levels"]
     rows = []
     print(f"{'graph':<8} {'thr':>3} {'round':>5} {'tract ms':>10} {'ort ms':>10} {'tract/ort':>10}")
+    thread_counts = [int(v) for v in a.threads.split(",")]
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
     try:
         for round_ in range(1, a.repeat + 1):
-            for t in (int(v) for v in a.threads.split(",")):
+            for t in thread_counts:
                 rows += measure(a, t, round_, (pw, ph), (channels, levels))
     finally:
         for b in busy:
             b.kill()
+            b.wait()
     if a.json:
         json.dump({"cpu": cpu_name(), "cores": os.cpu_count(), "size": a.size, "busy": a.busy, "rows": rows}, open(a.json, "w"), indent=1)
 
