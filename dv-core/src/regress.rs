@@ -28,20 +28,20 @@ use crate::error::{check_len, Error};
 use crate::grid::{Grid, Pixels, DOWNSAMPLE};
 
 /// Source taps of one output index along an axis upsampled ×4 with `align_corners=False`:
-/// `src = (i + 0.5)/4 − 0.5`, clamped below at 0 and above at `n − 1`.
+/// `src = (i + 0.5)/4 − 0.5 = (2i − 3)/8`, clamped below at 0 and above at `n − 1`. Returns
+/// the two cells and the upper one's weight in eighths, `m ∈ {1, 3, 5, 7}` (always odd). A
+/// clamped index gets the same cell twice (with `m = 1`), which weighs it fully either way.
 #[inline(always)]
-fn taps(i: usize, n: usize) -> (usize, usize, f32) {
-    // (i + 0.5)/4 − 0.5 = (2i − 3)/8; the fraction is a multiple of 1/8, exact in f32.
+fn taps(i: usize, n: usize) -> (usize, usize, usize) {
     let num = 2 * i as isize - 3;
     if num <= 0 {
-        return (0, 0, 0.0);
+        return (0, 0, 1);
     }
     let i0 = (num / 8) as usize;
-    let frac = (num % 8) as f32 / 8.0;
     if i0 >= n - 1 {
-        (n - 1, n - 1, 0.0)
+        (n - 1, n - 1, 1)
     } else {
-        (i0, i0 + 1, frac)
+        (i0, i0 + 1, (num % 8) as usize)
     }
 }
 
@@ -82,19 +82,117 @@ fn exp_reduced(r: f32, n: f32) -> f32 {
     p * f32::from_bits(bits)
 }
 
+/// Arguments below this clamp in [`exp64`] (`e^{−700}` is still a normal f64). A level
+/// clamped there lies over 358 400 logits below its cell's largest ([`cell_powers`] scales
+/// by 1/512); every trilinear weight of a cell is at least 1/512, so every term it enters lies
+/// over 700 logits below the pixel's reference, where no term matters.
+const EXP64_MIN: f64 = -700.0;
+
+/// `e^x` in f64 for `x ≤ 0` (arguments below [`EXP64_MIN`] clamp to it): `x = n·ln2 + r`,
+/// `|r| ≤ ln2/2`, a degree-10 Taylor polynomial (truncation < 3e-13 relative) and `2^n` put
+/// into the exponent bits. Branch-free, so a loop of them vectorises.
+#[inline(always)]
+fn exp64(x: f64) -> f64 {
+    const ROUND: f64 = 6_755_399_441_055_744.0; // 1.5·2⁵²: adding it rounds to an integer
+                                                // ln 2 in two parts (fdlibm's): `n·LN2_HI` is exact for |n| < 2³².
+    const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    let x = x.max(EXP64_MIN);
+    let n = (x * core::f64::consts::LOG2_E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let mut p = 1.0 / 3_628_800.0;
+    for k in (1..10).rev() {
+        p = p * r + 1.0 / FACTORIAL[k];
+    }
+    p = p * r + 1.0;
+    // n + 1023 ∈ [13, 1023] is a normal exponent, read off the mantissa of n + 1023 + 2⁵²
+    // and shifted into the exponent field (integer ops, as in `exp_reduced`).
+    let bits = (n + (1023.0 + 4_503_599_627_370_496.0)).to_bits() << 52;
+    p * f64::from_bits(bits)
+}
+
+/// `k!` for `k < 10`, the Taylor coefficients' denominators.
+const FACTORIAL: [f64; 10] = [1.0, 1.0, 2.0, 6.0, 24.0, 120.0, 720.0, 5040.0, 40_320.0, 362_880.0];
+
+/// The odd powers `v¹, v³, v⁵, v⁷` of `L` values, indexed `(p − 1)/2`; `v[0]` holds `v` on
+/// entry. An upsampling weight `m/8` (odd `m`) and its complement `(8 − m)/8` pick rows
+/// `(m − 1)/2` and `(7 − m)/2`.
+type Odd<const L: usize> = [[f64; L]; 4];
+
+/// Fills rows 1–3 of `v` from row 0.
+#[inline(always)]
+fn odd_powers<const L: usize>(v: &mut Odd<L>) {
+    let [v1, v3, v5, v7] = v;
+    for (((&a, a3), a5), a7) in v1.iter().zip(v3).zip(v5).zip(v7) {
+        let a2 = a * a;
+        *a3 = a2 * a;
+        *a5 = *a3 * a2;
+        *a7 = *a5 * a2;
+    }
+}
+
+/// `(v_lo^{8−m} · v_hi^m)` per level: the exponential of an upsampled (interpolated at
+/// `m/8`) argument from the odd powers of the exponentials at its two taps.
+#[inline(always)]
+fn blend<const L: usize>(lo: &Odd<L>, hi: &Odd<L>, m: usize, out: &mut [f64; L]) {
+    for ((o, &a), &b) in out.iter_mut().zip(&lo[(7 - m) / 2]).zip(&hi[(m - 1) / 2]) {
+        *o = a * b;
+    }
+}
+
+/// The per-cell start of the multiplicative form of [`pixel`] for one row of cells of a
+/// strip: `T_k = e^{(c_k − top)/512}` for each of `n` cells `x_s..` of cell row `y` (`top`
+/// the cell's largest level, so `T ≤ 1`) and its odd powers.
+#[inline(always)]
+fn cell_powers<const L: usize>(cost: &[f32], grid: Grid, y: usize, x_s: usize, n: usize, out: &mut [Odd<L>; SPAN]) {
+    let cells = grid.cells();
+    let at = y * grid.w() + x_s;
+    for l in 0..L {
+        // A level's cells are contiguous: one row read per level, scattered to the cells.
+        for (o, &v) in out.iter_mut().zip(&cost[l * cells + at..][..n]) {
+            o[0][l] = v as f64;
+        }
+    }
+    for o in out.iter_mut().take(n) {
+        let top = max4(L, |k| o[0][k]);
+        // `c − top` is exact in f64 (two f32s), and so is the scaling by a power of two.
+        for v in o[0].iter_mut() {
+            *v = exp64((*v - top) * (1.0 / 512.0));
+        }
+        odd_powers(o);
+    }
+}
+
 /// Per-pixel scratch, structure-of-arrays over levels and segments.
 struct Scratch<const L: usize> {
-    /// Rows `g¹, g³, g⁵, g⁷` of `g_k = e^{(c_k − c_max)/8}` per level (`c_max` ≥ every level),
-    /// then a zero row, so that segment `L − 1` may read level `L` (its result is discarded).
-    pow: [[f32; L]; 5],
+    /// `g_k = e^{(c_k − R)/8}` per level (row 0, filled by [`rows`]), then a zero row, so
+    /// that segment `L − 1` reads a level `L` of weight 0 (and gets no mass).
+    g: [[f32; L]; 2],
     /// `terms[j][k]`: the weight of `D = 4k + 2 + j` (segment `k`, term `j`) up to a common
-    /// factor.
+    /// factor, in the exact fallback only.
     terms: [[f32; L]; 4],
     /// Segment mass `Σ_j w_j` and first moment `Σ_j (4k + 2 + j)·w_j` (f32 terms summed in f64).
     mass: [f64; L],
     first: [f64; L],
     /// Position of each segment's first term, `4k + 2`.
     start: [f64; L],
+}
+
+/// The four weights `a^{7−2j}·b^{2j+1}` of a segment between levels of `g = a` and `b`.
+#[inline(always)]
+fn segment_terms(a: f32, b: f32) -> [f32; 4] {
+    let (a2, b2) = (a * a, b * b);
+    let (a3, b3) = (a2 * a, b2 * b);
+    let (a5, b5) = (a3 * a2, b3 * b2);
+    [a5 * a2 * b, a5 * b3, a3 * b5, a * (b5 * b2)]
+}
+
+/// `a⁸` (the weight of an end of the disparity range, two values of one level).
+#[inline(always)]
+fn eighth(a: f32) -> f64 {
+    let a2 = a * a;
+    let a4 = a2 * a2;
+    (a4 * a4) as f64
 }
 
 impl<const L: usize> Scratch<L> {
@@ -104,11 +202,31 @@ impl<const L: usize> Scratch<L> {
             *v = (4 * k + 2) as f64;
         }
         Scratch {
-            pow: [[0.0; L]; 5],
+            g: [[0.0; L]; 2],
             terms: [[0.0; L]; 4],
             mass: [0.0; L],
             first: [0.0; L],
             start,
+        }
+    }
+
+    /// Mass and first moment of each segment straight from `g`, its four terms summed in
+    /// closed form: with `a = g_k`, `b = g_{k+1}`, `Σ_j a^{7−2j} b^{2j+1} = ab(a²+b²)(a⁴+b⁴)`
+    /// and `Σ_j j·a^{7−2j} b^{2j+1} = ab·b²((a²+b²)² + 2b⁴)`: all terms positive, so no
+    /// cancellation, and fewer roundings than the terms one by one. Slot `L − 1` reads the
+    /// zero level and gets 0.
+    #[inline(always)]
+    fn moments_from_g(&mut self) {
+        let g = self.g.as_flattened();
+        let segs = g[..L].iter().zip(&g[1..=L]);
+        for (((&a, &b), m), (f, &st)) in segs.zip(&mut self.mass).zip(self.first.iter_mut().zip(&self.start)) {
+            let (a2, b2) = (a * a, b * b);
+            let (a4, b4) = (a2 * a2, b2 * b2);
+            let (ab, s2) = (a * b, a2 + b2);
+            let mass = ab * s2 * (a4 + b4);
+            let moment = ab * b2 * (s2 * s2 + (b4 + b4));
+            *m = mass as f64;
+            *f = *m * st + moment as f64;
         }
     }
 
@@ -204,65 +322,37 @@ fn sum8(n: usize, f: impl FnMut(usize) -> f64) -> f64 {
     fold::<8>(n, 0.0, f, |a, b| a + b)
 }
 
-/// Below this total (relative to the reference `c_max` ≥ every level, whose `e^0 = 1` need
-/// not be an upsampled logit) the fast terms may have lost precision to underflow, and
-/// [`pixel`] takes the exact form. A total of `1e-10 ≈ e^{−23}` keeps every term that matters
-/// (within `e^{−30}` of the total) a normal f32. It takes the largest level's neighbours
-/// ~180 logits below it, or a reference ~23 logits above the pixel's largest upsampled logit
-/// (the reference is the larger of two neighbouring cells' maxima), both far from trained costs.
-const FAST_TOTAL_MIN: f64 = 1e-10;
+/// Below this total (relative to the pixel's reference `R` ≥ every upsampled logit, whose
+/// `e^0 = 1` need not be a term) the fast terms may have lost precision to underflow, and
+/// [`pixel`] takes the exact form. At `1e-24 ≈ e^{−55}` every term that can move the result by
+/// 1e-5 px (within `e^{−17}` of the total) is over `e^{−72}`, a normal f32 (from `e^{−87}`),
+/// and so is every factor of it (all are ≤ 1). It takes a pixel whose largest upsampled logit
+/// lies ~55 logits below `R` (steep peaks, ~440 logits over their neighbours, or cells peaked
+/// at levels far apart on floors ~70 logits down), far from trained costs.
+const FAST_TOTAL_MIN: f64 = 1e-24;
 
-/// Disparity and uncertainty of one pixel from its `L` interpolated logits `c`, given a bound
-/// `c_max` ≥ every `c_k` (to an ulp) that is near the largest.
+/// `e^{−87}`: [`pixel`]'s `g` is kept at or above it (a normal f32), so no product of them
+/// starts from a subnormal; a `g` that small only enters terms far below [`FAST_TOTAL_MIN`].
+const G_MIN: f64 = 1.646_4e-38;
+
+/// Disparity and uncertainty of one pixel from `g_k = e^{(c_k − R)/8}` of its `L`
+/// interpolated logits `c_k` (in `s.g[0]`, from [`rows`]), relative to a reference `R` ≥
+/// every `c_k`. `exact_col` gives the `c_k` themselves, for the exact fallback.
 ///
 /// Segment `k` holds the upsampled logits `(1 − f)·c_k + f·c_{k+1}` at `f = (2j+1)/8`
-/// (`j = 0..4`, `D = 4k + 2 + j`), so relative to `c_max` each weight is a product of eighth
-/// powers, `g_k^{7−2j}·g_{k+1}^{2j+1}` with `g_k = e^{(c_k − c_max)/8} ≤ 1`:
-/// one `exp` per level, not one per term, and no term exceeds 1. When that loses the largest
-/// term to underflow (see [`FAST_TOTAL_MIN`]) the pixel is redone term by term.
+/// (`j = 0..4`, `D = 4k + 2 + j`), so relative to `R` each weight is a product of eighth
+/// powers, `g_k^{7−2j}·g_{k+1}^{2j+1}`: no `exp` per term, and no term exceeds 1. When that
+/// loses the largest term to underflow (see [`FAST_TOTAL_MIN`]) the pixel is redone term by
+/// term.
 /// The uncertainty `Σ w·|D − d|` is `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is
 /// zero): whole segments below `d` as `d·Σ mass − Σ first`, one straddling segment term by term.
 /// Without `with_u` the uncertainty is skipped (returned as 0); a run-time flag, not a
 /// const parameter, so the (large, inlined) row loop exists once in the binary.
 #[inline(always)]
-fn pixel<const L: usize>(c: &[f64], c_max: f64, s: &mut Scratch<L>, with_u: bool) -> (f32, f32) {
+fn pixel<const L: usize>(s: &mut Scratch<L>, with_u: bool, exact_col: impl FnOnce() -> [f64; L]) -> (f32, f32) {
     let n = L - 1; // segments
-    let c = &c[..L];
-    // `g_k`'s argument `x = (c_k − c_max)/8 ≤ 0` (to an ulp) is formed and reduced to
-    // `x = n·ln2 + r` in f64, so `r` is exact to f32 rounding however large `|x|`: next to a
-    // sharp peak the largest term is `g_peak⁷·g_k` with `x` far below 0, and an f32 `x` would
-    // carry an absolute error of ~2e-6 there (two near-equal modes far apart move the
-    // disparity ~30 px per unit of logit difference). Then the f32 polynomial on whole f32
-    // vectors.
-    const ROUND: f64 = 6_755_399_441_055_744.0; // 1.5·2⁵²: adding it rounds to an integer
-    let pow = s.pow.as_flattened_mut();
-    let (rs, ns) = pow[..2 * L].split_at_mut(L);
-    for ((r, n), &c) in rs.iter_mut().zip(ns.iter_mut()).zip(c) {
-        let x = (0.125 * (c - c_max)).max(EXP_MIN as f64);
-        let nf = (x * core::f64::consts::LOG2_E + ROUND) - ROUND;
-        (*r, *n) = ((x - nf * core::f64::consts::LN_2) as f32, nf as f32);
-    }
-    for (r, &n) in rs.iter_mut().zip(ns.iter()) {
-        // x = EXP_MIN (clamped) stands for anything below: its 2^n·e^r ≈ 1.6e-38 ≪ any term
-        // that matters, so no select is needed.
-        *r = exp_reduced(*r, n);
-    }
-    for k in 0..L {
-        let g = pow[k];
-        let g2 = g * g;
-        let g3 = g2 * g;
-        let g5 = g3 * g2;
-        (pow[L + k], pow[2 * L + k], pow[3 * L + k]) = (g3, g5, g5 * g2);
-    }
-    let (p1, p3, p5, p7) = (&pow[..=L], &pow[L..=2 * L], &pow[2 * L..=3 * L], &pow[3 * L..=4 * L]);
-    // One zipped loop per term: indexed `k`/`k + 1` reads become a scalar recurrence.
-    for (t, (lo, hi)) in s.terms.iter_mut().zip([(p7, p1), (p5, p3), (p3, p5), (p1, p7)]) {
-        for ((t, &a), &b) in t.iter_mut().zip(&lo[..L]).zip(&hi[1..]) {
-            *t = a * b;
-        }
-    }
-    let mut ends = ((p7[0] * p1[0]) as f64, (p7[n] * p1[n]) as f64);
-    s.moments();
+    s.moments_from_g();
+    let mut ends = (eighth(s.g[0][0]), eighth(s.g[0][n]));
 
     let last = (4 * L - 2) as f64;
     let sums = |s: &Scratch<L>, (e_first, e_last): (f64, f64)| {
@@ -271,8 +361,9 @@ fn pixel<const L: usize>(c: &[f64], c_max: f64, s: &mut Scratch<L>, with_u: bool
         (total, first)
     };
     let (mut total, mut first) = sums(s, ends);
-    if total < FAST_TOTAL_MIN {
-        ends = s.exact_terms(c);
+    let exact = total < FAST_TOTAL_MIN;
+    if exact {
+        ends = s.exact_terms(&exact_col());
         (total, first) = sums(s, ends);
     }
     let d = first / total;
@@ -293,12 +384,42 @@ fn pixel<const L: usize>(c: &[f64], c_max: f64, s: &mut Scratch<L>, with_u: bool
     // The straddling segment is the next one, if there is one (its terms past `d` add 0).
     let k = whole.min(n - 1);
     let on = if whole < n { 1.0 } else { 0.0 };
-    half += on * sum4(4, |j| s.terms[j][k] as f64 * below(s.start[k] + j as f64));
+    let terms = if exact {
+        [0, 1, 2, 3].map(|j| s.terms[j][k])
+    } else {
+        let g = s.g.as_flattened();
+        segment_terms(g[k], g[k + 1])
+    };
+    half += on * sum4(4, |j| terms[j] as f64 * below(s.start[k] + j as f64));
     (d as f32, (2.0 * half / total) as f32)
 }
 
-/// Cells whose vertical interpolation is gathered at once (a stack tile of `TILE × L` f64).
+/// The slot of `slots` that holds cell row `y` of the strip of `n` cells from `x_s`, filled
+/// now if neither does, in place of the slot that does not hold `keep` (the row's other cell
+/// row). Rows go down, so the slot replaced is never needed again.
+#[inline(always)]
+fn slot<const L: usize>(
+    slots: &mut [[Odd<L>; SPAN]; 2],
+    tags: &mut [usize; 2],
+    (y, keep): (usize, usize),
+    cost: &[f32],
+    grid: Grid,
+    (x_s, n): (usize, usize),
+) -> usize {
+    if let Some(i) = tags.iter().position(|&t| t == y) {
+        return i;
+    }
+    let i = usize::from(tags[0] == keep);
+    cell_powers::<L>(cost, grid, y, x_s, n, &mut slots[i]);
+    tags[i] = y;
+    i
+}
+
+/// Cells a strip's pixels take their left tap from; a strip holds `SPAN = TILE + 1` cells
+/// (the last one for the right taps).
 const TILE: usize = 8;
+/// Cells held per strip.
+const SPAN: usize = TILE + 1;
 
 /// Regresses a cost `[L][h][w]` (a logit: larger = more likely) into full-resolution
 /// disparity and uncertainty (`4h × 4w`, pixels); `maxdisp = 4L`.
@@ -378,61 +499,63 @@ fn rows<const L: usize>(job: Job<'_>) {
     } = job;
     let with_u = uncertainty.is_some();
     let uncertainty = uncertainty.unwrap_or_default();
-    let cells = grid.cells();
     let (h, w, cols) = (grid.h(), grid.w(), pixels.cols(grid));
-    // The column is interpolated in f64: with two near-equal modes far apart the disparity
-    // moves ~30 px per unit of logit difference, so f32 interpolation error would show.
-    let mut col = [0.0f64; L];
     let mut scratch = Scratch::<L>::new();
-    // `rows[i]` = the vertical interpolation of cell `x_start + i` for this output row.
-    let mut rows = [[0.0f64; L]; TILE];
-    // `top[i]`: the largest level of `rows[i]`; a pixel's levels, convex combinations of two
-    // rows, lie below the larger of their two (to an ulp).
-    let mut top = [0.0f64; TILE];
-    for (row, r) in out_rows.enumerate() {
-        let (y0, y1, fy) = taps(pixels.full(r), h);
-        let fy = fy as f64;
-        let mut x_start = usize::MAX; // first cell held in `rows`
-        for c in 0..cols {
-            let (x0, x1, fx) = taps(pixels.full(c), w);
-            if x_start == usize::MAX || x1 >= x_start + TILE {
-                // Refill from x0: every later pixel's taps are ≥ x0.
-                x_start = x0;
-                let n = TILE.min(w - x0);
-                let (up, down) = (y0 * w + x0, y1 * w + x0);
-                for l in 0..L {
-                    // A level's cells are contiguous: interpolate them as one vector, then
-                    // scatter into the per-cell columns.
-                    let p = &cost[l * cells..];
-                    let mut v = [0.0f64; TILE];
-                    if let (Some(a), Some(b)) = (p.get(up..up + TILE), p.get(down..down + TILE)) {
-                        for ((v, &a), &b) in v.iter_mut().zip(a).zip(b) {
-                            *v = a as f64 + fy * (b as f64 - a as f64);
-                        }
-                    } else {
-                        for ((v, &a), &b) in v.iter_mut().zip(&p[up..up + n]).zip(&p[down..down + n]) {
-                            *v = a as f64 + fy * (b as f64 - a as f64);
-                        }
-                    }
-                    for (r, &v) in rows.iter_mut().zip(&v).take(n) {
-                        r[l] = v;
-                    }
-                }
-                for (r, m) in rows.iter().zip(&mut top).take(n) {
-                    *m = max4(L, |k| r[k]);
-                }
+    // The multiplicative form (see the module docs): a pixel's logits are interpolations at
+    // eighths, so `e^{(c − R)/8}` is a product of odd powers of per-cell exponentials
+    // `T = e^{(level − top)/512}` — vertically `U = T₀^{8−m}·T₁^m = e^{(v − R_v)/64}`, then
+    // horizontally `g = U_a^{8−m}·U_b^m`, where `R` is the same interpolation of the cells'
+    // tops (so `R` ≥ every `c_k`, `g ≤ 1`). Everything before `g` is f64 (rounding ~1e-14
+    // relative): an f32 logit would carry ~2e-6 logits of error next to a sharp peak, and with
+    // two near-equal modes far apart the disparity moves ~30 px per logit.
+    // `slots`: the cell powers of two cell rows of the strip (`tags` says which).
+    let mut slots = [[[[0.0f64; L]; 4]; SPAN]; 2];
+    let mut upow = [[[0.0f64; L]; 4]; SPAN];
+    let mut c_begin = 0;
+    while c_begin < cols {
+        // A strip: the pixels whose taps lie in cells `x_s .. x_s + SPAN`, every row of the band.
+        let x_s = taps(pixels.full(c_begin), w).0;
+        let n_cells = SPAN.min(w - x_s);
+        let mut c_end = c_begin;
+        while c_end < cols && taps(pixels.full(c_end), w).1 < x_s + SPAN {
+            c_end += 1;
+        }
+        let mut tags = [usize::MAX; 2];
+        for (row, r) in out_rows.clone().enumerate() {
+            let (y0, y1, my) = taps(pixels.full(r), h);
+            let s0 = slot::<L>(&mut slots, &mut tags, (y0, y1), cost, grid, (x_s, n_cells));
+            let s1 = slot::<L>(&mut slots, &mut tags, (y1, y0), cost, grid, (x_s, n_cells));
+            for (u, (lo, hi)) in upow.iter_mut().zip(slots[s0].iter().zip(&slots[s1])).take(n_cells) {
+                blend(lo, hi, my, &mut u[0]);
+                odd_powers(u);
             }
-            let (a, b, fx) = (&rows[x0 - x_start], &rows[x1 - x_start], fx as f64);
-            for ((v, &p), &q) in col.iter_mut().zip(a).zip(b) {
-                *v = p + fx * (q - p);
-            }
-            let (ta, tb) = (top[x0 - x_start], top[x1 - x_start]);
-            let (d, u) = pixel::<L>(&col, if tb > ta { tb } else { ta }, &mut scratch, with_u);
-            disparity[row * cols + c] = d;
-            if with_u {
-                uncertainty[row * cols + c] = u;
+            for c in c_begin..c_end {
+                let (x0, x1, mx) = taps(pixels.full(c), w);
+                let (ua, ub) = (&upow[x0 - x_s], &upow[x1 - x_s]);
+                let g = &mut scratch.g[0];
+                for ((g, &a), &b) in g.iter_mut().zip(&ua[(7 - mx) / 2]).zip(&ub[(mx - 1) / 2]) {
+                    *g = (a * b).max(G_MIN) as f32;
+                }
+                // The exact fallback's logits: the bilinear interpolation itself, in f64.
+                let exact_col = || {
+                    let (fy, fx) = (my as f64 / 8.0, mx as f64 / 8.0);
+                    let mut col = [0.0f64; L];
+                    for (l, v) in col.iter_mut().enumerate() {
+                        let at = |y: usize, x: usize| cost[l * grid.cells() + y * w + x] as f64;
+                        let vert = |x: usize| at(y0, x) + fy * (at(y1, x) - at(y0, x));
+                        let (p, q) = (vert(x0), vert(x1));
+                        *v = p + fx * (q - p);
+                    }
+                    col
+                };
+                let (d, u) = pixel::<L>(&mut scratch, with_u, exact_col);
+                disparity[row * cols + c] = d;
+                if with_u {
+                    uncertainty[row * cols + c] = u;
+                }
             }
         }
+        c_begin = c_end;
     }
 }
 
