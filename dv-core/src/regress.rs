@@ -114,16 +114,23 @@ fn exp64(x: f64) -> f64 {
 /// `k!` for `k < 10`, the Taylor coefficients' denominators.
 const FACTORIAL: [f64; 10] = [1.0, 1.0, 2.0, 6.0, 24.0, 120.0, 720.0, 5040.0, 40_320.0, 362_880.0];
 
-/// The odd powers `v¹, v³, v⁵, v⁷` of `L` values, indexed `(p − 1)/2`; `v[0]` holds `v` on
-/// entry. An upsampling weight `m/8` (odd `m`) and its complement `(8 − m)/8` pick rows
-/// `(m − 1)/2` and `(7 − m)/2`.
-type Odd<const L: usize> = [[f64; L]; 4];
+/// Cells a strip of pixels takes its left taps from: one lane each.
+const LANES: usize = 8;
+/// Cells held per strip: the lanes' cells and the next one (the last lane's right tap).
+const SPAN: usize = LANES + 1;
 
-/// Fills rows 1–3 of `v` from row 0.
+/// A strip's per-cell values, level-major so that a level's cells are contiguous (as in the
+/// `[L][h][w]` cost) and the lanes read them as one vector: `[power][level][cell]`, the odd
+/// powers `v¹, v³, v⁵, v⁷` indexed `(p − 1)/2`. An upsampling weight `m/8` (odd `m`) and its
+/// complement `(8 − m)/8` pick powers `(m − 1)/2` and `(7 − m)/2`.
+type Strip<const L: usize> = [[[f64; SPAN]; L]; 4];
+
+/// Fills powers 1–3 of `v` from power 0.
 #[inline(always)]
-fn odd_powers<const L: usize>(v: &mut Odd<L>) {
+fn odd_powers<const L: usize>(v: &mut Strip<L>) {
     let [v1, v3, v5, v7] = v;
-    for (((&a, a3), a5), a7) in v1.iter().zip(v3).zip(v5).zip(v7) {
+    let rows = v1.as_flattened().iter().zip(v3.as_flattened_mut());
+    for ((&a, a3), (a5, a7)) in rows.zip(v5.as_flattened_mut().iter_mut().zip(v7.as_flattened_mut())) {
         let a2 = a * a;
         *a3 = a2 * a;
         *a5 = *a3 * a2;
@@ -131,51 +138,51 @@ fn odd_powers<const L: usize>(v: &mut Odd<L>) {
     }
 }
 
-/// `(v_lo^{8−m} · v_hi^m)` per level: the exponential of an upsampled (interpolated at
-/// `m/8`) argument from the odd powers of the exponentials at its two taps.
+/// `T = e^{(c − top)/512}` for the cells `x_s .. x_s + n` of cell row `y` (`top` each cell's
+/// largest level, so `T ≤ 1`), and its odd powers; cells past `n` (past the grid) get `T = 1`
+/// and are never read.
 #[inline(always)]
-fn blend<const L: usize>(lo: &Odd<L>, hi: &Odd<L>, m: usize, out: &mut [f64; L]) {
-    for ((o, &a), &b) in out.iter_mut().zip(&lo[(7 - m) / 2]).zip(&hi[(m - 1) / 2]) {
-        *o = a * b;
-    }
-}
-
-/// The per-cell start of the multiplicative form of [`pixel`] for one row of cells of a
-/// strip: `T_k = e^{(c_k − top)/512}` for each of `n` cells `x_s..` of cell row `y` (`top`
-/// the cell's largest level, so `T ≤ 1`) and its odd powers.
-#[inline(always)]
-fn cell_powers<const L: usize>(cost: &[f32], grid: Grid, y: usize, x_s: usize, n: usize, out: &mut [Odd<L>; SPAN]) {
+fn cell_powers<const L: usize>(cost: &[f32], grid: Grid, y: usize, x_s: usize, n: usize, out: &mut Strip<L>) {
     let cells = grid.cells();
     let at = y * grid.w() + x_s;
-    for l in 0..L {
-        // A level's cells are contiguous: one row read per level, scattered to the cells.
-        for (o, &v) in out.iter_mut().zip(&cost[l * cells + at..][..n]) {
-            o[0][l] = v as f64;
+    let mut top = [f64::NEG_INFINITY; SPAN];
+    for (l, row) in out[0].iter_mut().enumerate() {
+        *row = [0.0; SPAN];
+        for (o, &v) in row.iter_mut().zip(&cost[l * cells + at..][..n]) {
+            *o = v as f64;
+        }
+        for (t, &v) in top.iter_mut().zip(row.iter()) {
+            *t = if v > *t { v } else { *t };
         }
     }
-    for o in out.iter_mut().take(n) {
-        let top = max4(L, |k| o[0][k]);
+    for row in out[0].iter_mut() {
         // `c − top` is exact in f64 (two f32s), and so is the scaling by a power of two.
-        for v in o[0].iter_mut() {
-            *v = exp64((*v - top) * (1.0 / 512.0));
+        for (v, &t) in row.iter_mut().zip(&top) {
+            *v = exp64((*v - t) * (1.0 / 512.0));
         }
-        odd_powers(o);
     }
+    odd_powers(out);
 }
 
-/// Per-pixel scratch, structure-of-arrays over levels and segments.
-struct Scratch<const L: usize> {
-    /// `g_k = e^{(c_k − R)/8}` per level (row 0, filled by [`rows`]), then a zero row, so
-    /// that segment `L − 1` reads a level `L` of weight 0 (and gets no mass).
-    g: [[f32; L]; 2],
-    /// `terms[j][k]`: the weight of `D = 4k + 2 + j` (segment `k`, term `j`) up to a common
-    /// factor, in the exact fallback only.
-    terms: [[f32; L]; 4],
-    /// Segment mass `Σ_j w_j` and first moment `Σ_j (4k + 2 + j)·w_j` (f32 terms summed in f64).
-    mass: [f64; L],
-    first: [f64; L],
-    /// Position of each segment's first term, `4k + 2`.
-    start: [f64; L],
+/// The slot of `slots` that holds cell row `y` of the strip of `n` cells from `x_s`, filled
+/// now if neither does, in place of the slot that does not hold `keep` (the row's other cell
+/// row). Rows go down, so the slot replaced is never needed again.
+#[inline(always)]
+fn slot<const L: usize>(
+    slots: &mut [Strip<L>; 2],
+    tags: &mut [usize; 2],
+    (y, keep): (usize, usize),
+    cost: &[f32],
+    grid: Grid,
+    (x_s, n): (usize, usize),
+) -> usize {
+    if let Some(i) = tags.iter().position(|&t| t == y) {
+        return i;
+    }
+    let i = usize::from(tags[0] == keep);
+    cell_powers::<L>(cost, grid, y, x_s, n, &mut slots[i]);
+    tags[i] = y;
+    i
 }
 
 /// The four weights `a^{7−2j}·b^{2j+1}` of a segment between levels of `g = a` and `b`.
@@ -195,86 +202,129 @@ fn eighth(a: f32) -> f64 {
     (a4 * a4) as f64
 }
 
-impl<const L: usize> Scratch<L> {
-    fn new() -> Self {
-        let mut start = [0.0f64; L];
-        for (k, v) in start.iter_mut().enumerate() {
-            *v = (4 * k + 2) as f64;
-        }
-        Scratch {
-            g: [[0.0; L]; 2],
-            terms: [[0.0; L]; 4],
-            mass: [0.0; L],
-            first: [0.0; L],
-            start,
-        }
-    }
+/// Below this total (relative to the pixel's reference `R` ≥ every upsampled logit, whose
+/// `e^0 = 1` need not be a term) the fast terms may have lost precision to underflow, and the
+/// pixel is redone exactly ([`Exact`]). At `1e-24 ≈ e^{−55}` every term that can move the
+/// result by 1e-5 px (within `e^{−17}` of the total) is over `e^{−72}`, a normal f32 (from
+/// `e^{−87}`), and so is every factor of it (all are ≤ 1). It takes a pixel whose largest
+/// upsampled logit lies ~55 logits below `R` (steep peaks, ~440 logits over their neighbours,
+/// or cells peaked at levels far apart on floors ~70 logits down), far from trained costs.
+const FAST_TOTAL_MIN: f64 = 1e-24;
 
-    /// Mass and first moment of each segment straight from `g`, its four terms summed in
-    /// closed form: with `a = g_k`, `b = g_{k+1}`, `Σ_j a^{7−2j} b^{2j+1} = ab(a²+b²)(a⁴+b⁴)`
-    /// and `Σ_j j·a^{7−2j} b^{2j+1} = ab·b²((a²+b²)² + 2b⁴)`: all terms positive, so no
-    /// cancellation, and fewer roundings than the terms one by one. Slot `L − 1` reads the
-    /// zero level and gets 0.
-    #[inline(always)]
-    fn moments_from_g(&mut self) {
-        let g = self.g.as_flattened();
-        let segs = g[..L].iter().zip(&g[1..=L]);
-        for (((&a, &b), m), (f, &st)) in segs.zip(&mut self.mass).zip(self.first.iter_mut().zip(&self.start)) {
+/// `e^{−87}`: a `g` is kept at or above it (a normal f32), so no product of them starts from
+/// a subnormal; a `g` that small only enters terms far below [`FAST_TOTAL_MIN`].
+const G_MIN: f64 = 1.646_4e-38;
+
+/// Per-lane records of the first pass, for the uncertainty's second: each segment's mass and
+/// first moment, and each level's `g`.
+struct LaneScratch<const L: usize> {
+    mass: [[f64; LANES]; L],
+    first: [[f64; LANES]; L],
+    g: [[f32; LANES]; L],
+}
+
+/// What [`lanes`] gives for each of its pixels.
+struct LaneOut<const N: usize> {
+    d: [f32; N],
+    u: [f32; N],
+    /// Below [`FAST_TOTAL_MIN`]: the pixel must be redone exactly.
+    total: [f64; N],
+}
+
+/// Disparity and uncertainty of `N` pixels at once, one per lane, from the exponentials of
+/// their two horizontal taps: pixel `i`'s `g_k = e^{(c_k − R)/8}` is `lo[k][lo_at + i] ·
+/// hi[k][hi_at + i]` (the right odd powers of the taps' `U`, see [`rows`]).
+///
+/// Segment `k` holds the upsampled logits `(1 − f)·c_k + f·c_{k+1}` at `f = (2j+1)/8`
+/// (`j = 0..4`, `D = 4k + 2 + j`), so relative to `R` each weight is `a^{7−2j}·b^{2j+1}` with
+/// `a = g_k`, `b = g_{k+1}`; the segment's four sum in closed form, `ab(a²+b²)(a⁴+b⁴)`, and
+/// their first moment `Σ_j j·w_j = ab·b²((a²+b²)² + 2b⁴)` (all terms positive: no
+/// cancellation). No term exceeds 1. The ends `D = 0, 1` and `D = 4L−2, 4L−1` weigh `g⁸`.
+/// Every pixel is computed by the same operations in the same order whatever `N` and
+/// wherever its lane, so one pixel's bits never depend on its neighbours.
+///
+/// The uncertainty `Σ w·|D − d|` is `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is
+/// zero): whole segments below `d` as `d·mass − first`, one straddling segment term by term.
+/// Without `with_u` it is skipped (0); a run-time flag, so the row loop exists once.
+#[inline(always)]
+fn lanes<const L: usize, const N: usize>(
+    (lo, lo_at): (&[[f64; SPAN]; L], usize),
+    (hi, hi_at): (&[[f64; SPAN]; L], usize),
+    s: &mut LaneScratch<L>,
+    with_u: bool,
+) -> LaneOut<N> {
+    let n = L - 1; // segments
+    let g_at = |k: usize| -> [f32; N] {
+        let (a, b) = (&lo[k][lo_at..lo_at + N], &hi[k][hi_at..hi_at + N]);
+        core::array::from_fn(|i| (a[i] * b[i]).max(G_MIN) as f32)
+    };
+    let mut a = g_at(0);
+    let e_first = a.map(eighth);
+    let (mut mass, mut first) = ([0.0f64; N], [0.0f64; N]);
+    for k in 0..n {
+        let b = g_at(k + 1);
+        let start = (4 * k + 2) as f64;
+        for i in 0..N {
+            let (a, b) = (a[i], b[i]);
             let (a2, b2) = (a * a, b * b);
             let (a4, b4) = (a2 * a2, b2 * b2);
             let (ab, s2) = (a * b, a2 + b2);
-            let mass = ab * s2 * (a4 + b4);
-            let moment = ab * b2 * (s2 * s2 + (b4 + b4));
-            *m = mass as f64;
-            *f = *m * st + moment as f64;
-        }
-    }
-
-    /// Mass and first moment of each segment from `terms`; slot `L − 1` (no segment) is 0.
-    #[inline(always)]
-    fn moments(&mut self) {
-        for k in 0..L {
-            let [t0, t1, t2, t3] = [0, 1, 2, 3].map(|j| self.terms[j][k]);
-            let mass = (t0 + t1) + (t2 + t3);
-            let moment = t1 + 2.0 * t2 + 3.0 * t3;
-            self.mass[k] = mass as f64;
-            self.first[k] = self.mass[k] * self.start[k] + moment as f64;
-        }
-        (self.mass[L - 1], self.first[L - 1]) = (0.0, 0.0);
-    }
-
-    /// The exact fallback of [`pixel`] for costs so steep that terms relative to the largest
-    /// level underflow: every term's own `exp`, relative to the largest upsampled logit `m`
-    /// (the largest term is exactly 1). Returns the end weights (`D = 0, 1` and `D = 4L − 2,
-    /// 4L − 1`).
-    #[cold]
-    fn exact_terms(&mut self, c: &[f64]) -> (f64, f64) {
-        let n = L - 1;
-        // Segment `k`'s logits are `a + (2j + 1)/8·Δ`: its largest is the term nearest the
-        // larger end.
-        let mut m = if c[n] > c[0] { c[n] } else { c[0] };
-        for k in 0..n {
-            let (a, b) = (c[k], c[k + 1]);
-            let top = if b > a {
-                b - 0.125 * (b - a)
-            } else {
-                a + 0.125 * (b - a)
-            };
-            m = if top > m { top } else { m };
-        }
-        for k in 0..n {
-            let delta = c[k + 1] - c[k];
-            for j in 0..4 {
-                let z = c[k] + (2 * j + 1) as f64 * 0.125 * delta;
-                self.terms[j][k] = exp_nonpositive((z - m) as f32);
+            let m = (ab * s2 * (a4 + b4)) as f64;
+            let f = m * start + (ab * b2 * (s2 * s2 + (b4 + b4))) as f64;
+            mass[i] += m;
+            first[i] += f;
+            if with_u {
+                (s.mass[k][i], s.first[k][i], s.g[k][i]) = (m, f, a);
             }
         }
-        self.moments();
-        (
-            exp_nonpositive((c[0] - m) as f32) as f64,
-            exp_nonpositive((c[n] - m) as f32) as f64,
-        )
+        a = b;
     }
+    let e_last = a.map(eighth);
+    if with_u {
+        s.g[n][..N].copy_from_slice(&a);
+    }
+    let last = (4 * L - 2) as f64;
+    let total: [f64; N] = core::array::from_fn(|i| 2.0 * (e_first[i] + e_last[i]) + mass[i]);
+    let d: [f64; N] = core::array::from_fn(|i| (e_first[i] + e_last[i] * (2.0 * last + 1.0) + first[i]) / total[i]);
+    let mut out = LaneOut {
+        d: d.map(|d| d as f32),
+        u: [0.0; N],
+        total,
+    };
+    if !with_u {
+        return out;
+    }
+    let below = |d: f64, p: f64| (d - p).max(0.0);
+    let mut half: [f64; N] = core::array::from_fn(|i| {
+        e_first[i] * (below(d[i], 0.0) + below(d[i], 1.0)) + e_last[i] * (below(d[i], last) + below(d[i], last + 1.0))
+    });
+    // `whole` = #{k : 4k + 5 ≤ d} = ⌊(d − 1)/4⌋, by rounding `x − ½` (the 1.5·2⁵² trick, which
+    // vectorises where a cast does not). A tie rounds down to ⌊x⌋ − 1 only at `d = 4x + 1`,
+    // where segment `x` lies wholly above `d` and adds 0 either way.
+    const ROUND: f64 = 6_755_399_441_055_744.0;
+    let whole: [f64; N] = core::array::from_fn(|i| {
+        let x = ((d[i] - 1.0) * 0.25).max(0.0).min(n as f64);
+        (x - 0.5 + ROUND) - ROUND
+    });
+    for ((k, mass), first) in s.mass[..n].iter().enumerate().zip(&s.first[..n]) {
+        let kf = k as f64;
+        for i in 0..N {
+            // Both sides computed, then selected: a select vectorises, a branch does not.
+            let v = d[i] * mass[i] - first[i];
+            half[i] += if kf < whole[i] { v } else { 0.0 };
+        }
+    }
+    for i in 0..N {
+        // The straddling segment is the next one, if there is one (its terms past `d` add 0).
+        let whole = whole[i] as usize;
+        let k = whole.min(n - 1);
+        let on = if whole < n { 1.0 } else { 0.0 };
+        let t = segment_terms(s.g[k][i], s.g[k + 1][i]);
+        let start = (4 * k + 2) as f64;
+        half[i] += on * sum4(4, |j| t[j] as f64 * below(d[i], start + j as f64));
+        out.u[i] = (2.0 * half[i] / total[i]) as f32;
+    }
+    out
 }
 
 /// `f(0) ⊕ … ⊕ f(n−1)` folded in `W` lanes from `init` (independent chains, so it pipelines
@@ -304,122 +354,103 @@ fn fold<const W: usize>(n: usize, init: f64, mut f: impl FnMut(usize) -> f64, op
     acc[0]
 }
 
-/// The largest `f(k)` over `k < n` in four lanes (`−∞` when `n = 0`).
-#[inline(always)]
-fn max4(n: usize, f: impl FnMut(usize) -> f64) -> f64 {
-    fold::<4>(n, f64::NEG_INFINITY, f, |a, b| if b > a { b } else { a })
-}
-
 /// Sum of `f(k)` over `k < n` in four f64 lanes.
 #[inline(always)]
 fn sum4(n: usize, f: impl FnMut(usize) -> f64) -> f64 {
     fold::<4>(n, 0.0, f, |a, b| a + b)
 }
 
-/// Sum of `f(k)` over `k < n` in eight f64 lanes (two vectors: half the dependency chain).
-#[inline(always)]
-fn sum8(n: usize, f: impl FnMut(usize) -> f64) -> f64 {
-    fold::<8>(n, 0.0, f, |a, b| a + b)
+/// The exact form of a pixel, for costs so steep that the fast terms underflow: every term's
+/// own `exp`, relative to the largest upsampled logit (so the largest term is exactly 1).
+/// Structure-of-arrays over segments.
+struct Exact<const L: usize> {
+    /// `terms[j][k]`: the weight of `D = 4k + 2 + j` (segment `k`, term `j`) up to a common
+    /// factor.
+    terms: [[f32; L]; 4],
+    /// Segment mass `Σ_j w_j` and first moment `Σ_j (4k + 2 + j)·w_j` (f32 terms summed in f64).
+    mass: [f64; L],
+    first: [f64; L],
+    /// Position of each segment's first term, `4k + 2`.
+    start: [f64; L],
 }
 
-/// Below this total (relative to the pixel's reference `R` ≥ every upsampled logit, whose
-/// `e^0 = 1` need not be a term) the fast terms may have lost precision to underflow, and
-/// [`pixel`] takes the exact form. At `1e-24 ≈ e^{−55}` every term that can move the result by
-/// 1e-5 px (within `e^{−17}` of the total) is over `e^{−72}`, a normal f32 (from `e^{−87}`),
-/// and so is every factor of it (all are ≤ 1). It takes a pixel whose largest upsampled logit
-/// lies ~55 logits below `R` (steep peaks, ~440 logits over their neighbours, or cells peaked
-/// at levels far apart on floors ~70 logits down), far from trained costs.
-const FAST_TOTAL_MIN: f64 = 1e-24;
-
-/// `e^{−87}`: [`pixel`]'s `g` is kept at or above it (a normal f32), so no product of them
-/// starts from a subnormal; a `g` that small only enters terms far below [`FAST_TOTAL_MIN`].
-const G_MIN: f64 = 1.646_4e-38;
-
-/// Disparity and uncertainty of one pixel from `g_k = e^{(c_k − R)/8}` of its `L`
-/// interpolated logits `c_k` (in `s.g[0]`, from [`rows`]), relative to a reference `R` ≥
-/// every `c_k`. `exact_col` gives the `c_k` themselves, for the exact fallback.
-///
-/// Segment `k` holds the upsampled logits `(1 − f)·c_k + f·c_{k+1}` at `f = (2j+1)/8`
-/// (`j = 0..4`, `D = 4k + 2 + j`), so relative to `R` each weight is a product of eighth
-/// powers, `g_k^{7−2j}·g_{k+1}^{2j+1}`: no `exp` per term, and no term exceeds 1. When that
-/// loses the largest term to underflow (see [`FAST_TOTAL_MIN`]) the pixel is redone term by
-/// term.
-/// The uncertainty `Σ w·|D − d|` is `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is
-/// zero): whole segments below `d` as `d·Σ mass − Σ first`, one straddling segment term by term.
-/// Without `with_u` the uncertainty is skipped (returned as 0); a run-time flag, not a
-/// const parameter, so the (large, inlined) row loop exists once in the binary.
-#[inline(always)]
-fn pixel<const L: usize>(s: &mut Scratch<L>, with_u: bool, exact_col: impl FnOnce() -> [f64; L]) -> (f32, f32) {
-    let n = L - 1; // segments
-    s.moments_from_g();
-    let mut ends = (eighth(s.g[0][0]), eighth(s.g[0][n]));
-
-    let last = (4 * L - 2) as f64;
-    let sums = |s: &Scratch<L>, (e_first, e_last): (f64, f64)| {
-        let total = 2.0 * (e_first + e_last) + sum4(L, |k| s.mass[k]);
-        let first = e_first + e_last * (2.0 * last + 1.0) + sum4(L, |k| s.first[k]);
-        (total, first)
-    };
-    let (mut total, mut first) = sums(s, ends);
-    let exact = total < FAST_TOTAL_MIN;
-    if exact {
-        ends = s.exact_terms(&exact_col());
-        (total, first) = sums(s, ends);
-    }
-    let d = first / total;
-    if !with_u {
-        return (d as f32, 0.0);
+impl<const L: usize> Exact<L> {
+    fn new() -> Self {
+        let mut start = [0.0f64; L];
+        for (k, v) in start.iter_mut().enumerate() {
+            *v = (4 * k + 2) as f64;
+        }
+        Exact {
+            terms: [[0.0; L]; 4],
+            mass: [0.0; L],
+            first: [0.0; L],
+            start,
+        }
     }
 
-    // Σ_{D<d} w·(d − D): the ends, the `whole` segments whose last term `4k + 5 ≤ d`, then
-    // the next one, which straddles `d`.
-    let (e_first, e_last) = ends;
-    let below = |p: f64| (d - p).max(0.0);
-    let mut half = e_first * (below(0.0) + below(1.0)) + e_last * (below(last) + below(last + 1.0));
-    // `whole` = #{k : 4k + 5 ≤ d} = ⌊(d − 1)/4⌋ (the cast saturates d < 1 to 0). Branch-free
-    // from here: a per-pixel branch on `d` mispredicts.
-    let whole = (((d - 1.0) * 0.25) as usize).min(n);
-    let span = whole.next_multiple_of(8).min(L);
-    half += sum8(span, |k| if k < whole { d * s.mass[k] - s.first[k] } else { 0.0 });
-    // The straddling segment is the next one, if there is one (its terms past `d` add 0).
-    let k = whole.min(n - 1);
-    let on = if whole < n { 1.0 } else { 0.0 };
-    let terms = if exact {
-        [0, 1, 2, 3].map(|j| s.terms[j][k])
-    } else {
-        let g = s.g.as_flattened();
-        segment_terms(g[k], g[k + 1])
-    };
-    half += on * sum4(4, |j| terms[j] as f64 * below(s.start[k] + j as f64));
-    (d as f32, (2.0 * half / total) as f32)
+    /// Mass and first moment of each segment from `terms`; slot `L − 1` (no segment) is 0.
+    fn moments(&mut self) {
+        for k in 0..L {
+            let [t0, t1, t2, t3] = [0, 1, 2, 3].map(|j| self.terms[j][k]);
+            let mass = (t0 + t1) + (t2 + t3);
+            let moment = t1 + 2.0 * t2 + 3.0 * t3;
+            self.mass[k] = mass as f64;
+            self.first[k] = self.mass[k] * self.start[k] + moment as f64;
+        }
+        (self.mass[L - 1], self.first[L - 1]) = (0.0, 0.0);
+    }
+
+    /// The terms of the pixel of upsampled levels `c`; returns the end weights (`D = 0, 1`
+    /// and `D = 4L − 2, 4L − 1`).
+    fn exact_terms(&mut self, c: &[f64]) -> (f64, f64) {
+        let n = L - 1;
+        // Segment `k`'s logits are `a + (2j + 1)/8·Δ`: its largest is the term nearest the
+        // larger end.
+        let mut m = if c[n] > c[0] { c[n] } else { c[0] };
+        for k in 0..n {
+            let (a, b) = (c[k], c[k + 1]);
+            let top = if b > a {
+                b - 0.125 * (b - a)
+            } else {
+                a + 0.125 * (b - a)
+            };
+            m = if top > m { top } else { m };
+        }
+        for k in 0..n {
+            let delta = c[k + 1] - c[k];
+            for j in 0..4 {
+                let z = c[k] + (2 * j + 1) as f64 * 0.125 * delta;
+                self.terms[j][k] = exp_nonpositive((z - m) as f32);
+            }
+        }
+        self.moments();
+        (
+            exp_nonpositive((c[0] - m) as f32) as f64,
+            exp_nonpositive((c[n] - m) as f32) as f64,
+        )
+    }
+
+    /// Disparity and uncertainty (0 without `with_u`) of the pixel of levels `c`.
+    #[cold]
+    fn pixel(&mut self, c: &[f64; L], with_u: bool) -> (f32, f32) {
+        let n = L - 1;
+        let (e_first, e_last) = self.exact_terms(c);
+        let last = (4 * L - 2) as f64;
+        let total = 2.0 * (e_first + e_last) + sum4(L, |k| self.mass[k]);
+        let d = (e_first + e_last * (2.0 * last + 1.0) + sum4(L, |k| self.first[k])) / total;
+        if !with_u {
+            return (d as f32, 0.0);
+        }
+        let below = |p: f64| (d - p).max(0.0);
+        let mut half = e_first * (below(0.0) + below(1.0)) + e_last * (below(last) + below(last + 1.0));
+        let whole = (((d - 1.0) * 0.25) as usize).min(n);
+        half += sum4(whole, |k| d * self.mass[k] - self.first[k]);
+        if whole < n {
+            half += sum4(4, |j| self.terms[j][whole] as f64 * below(self.start[whole] + j as f64));
+        }
+        (d as f32, (2.0 * half / total) as f32)
+    }
 }
-
-/// The slot of `slots` that holds cell row `y` of the strip of `n` cells from `x_s`, filled
-/// now if neither does, in place of the slot that does not hold `keep` (the row's other cell
-/// row). Rows go down, so the slot replaced is never needed again.
-#[inline(always)]
-fn slot<const L: usize>(
-    slots: &mut [[Odd<L>; SPAN]; 2],
-    tags: &mut [usize; 2],
-    (y, keep): (usize, usize),
-    cost: &[f32],
-    grid: Grid,
-    (x_s, n): (usize, usize),
-) -> usize {
-    if let Some(i) = tags.iter().position(|&t| t == y) {
-        return i;
-    }
-    let i = usize::from(tags[0] == keep);
-    cell_powers::<L>(cost, grid, y, x_s, n, &mut slots[i]);
-    tags[i] = y;
-    i
-}
-
-/// Cells a strip's pixels take their left tap from; a strip holds `SPAN = TILE + 1` cells
-/// (the last one for the right taps).
-const TILE: usize = 8;
-/// Cells held per strip.
-const SPAN: usize = TILE + 1;
 
 /// Regresses a cost `[L][h][w]` (a logit: larger = more likely) into full-resolution
 /// disparity and uncertainty (`4h × 4w`, pixels); `maxdisp = 4L`.
@@ -500,7 +531,6 @@ fn rows<const L: usize>(job: Job<'_>) {
     let with_u = uncertainty.is_some();
     let uncertainty = uncertainty.unwrap_or_default();
     let (h, w, cols) = (grid.h(), grid.w(), pixels.cols(grid));
-    let mut scratch = Scratch::<L>::new();
     // The multiplicative form (see the module docs): a pixel's logits are interpolations at
     // eighths, so `e^{(c − R)/8}` is a product of odd powers of per-cell exponentials
     // `T = e^{(level − top)/512}` — vertically `U = T₀^{8−m}·T₁^m = e^{(v − R_v)/64}`, then
@@ -508,54 +538,92 @@ fn rows<const L: usize>(job: Job<'_>) {
     // tops (so `R` ≥ every `c_k`, `g ≤ 1`). Everything before `g` is f64 (rounding ~1e-14
     // relative): an f32 logit would carry ~2e-6 logits of error next to a sharp peak, and with
     // two near-equal modes far apart the disparity moves ~30 px per logit.
-    // `slots`: the cell powers of two cell rows of the strip (`tags` says which).
-    let mut slots = [[[[0.0f64; L]; 4]; SPAN]; 2];
-    let mut upow = [[[0.0f64; L]; 4]; SPAN];
-    let mut c_begin = 0;
-    while c_begin < cols {
-        // A strip: the pixels whose taps lie in cells `x_s .. x_s + SPAN`, every row of the band.
-        let x_s = taps(pixels.full(c_begin), w).0;
+    //
+    // Pixels between cells `j` and `j + 1` sit at columns `4j + 2 + q` (`q = 0..4`, weight
+    // `(2q + 1)/8` on `j + 1`); a strip takes `LANES` consecutive `j` as lanes, one column
+    // phase `q` at a time. The columns by the edges (0, 1 and the last two) weigh one cell.
+    let phases: &[usize] = match pixels {
+        Pixels::All => &[0, 1, 2, 3],
+        Pixels::Centres => &[0, 3],
+    };
+    let column = |j: usize, q: usize| match pixels {
+        Pixels::All => 4 * j + 2 + q,
+        Pixels::Centres => 2 * j + 1 + q / 3,
+    };
+    let (left, right): (&[usize], &[usize]) = match pixels {
+        Pixels::All => (&[0, 1], &[cols - 2, cols - 1]),
+        Pixels::Centres => (&[0], &[cols - 1]),
+    };
+    // `slots`: the cell powers of two cell rows of the strip (`tags` says which); `upow`: a
+    // row's `U` and its odd powers.
+    let mut slots = [[[[0.0f64; SPAN]; L]; 4]; 2];
+    let mut upow = [[[0.0f64; SPAN]; L]; 4];
+    let mut lane = LaneScratch::<L> {
+        mass: [[0.0; LANES]; L],
+        first: [[0.0; LANES]; L],
+        g: [[0.0; LANES]; L],
+    };
+    let mut exact = Exact::<L>::new();
+    let bases = w - 1; // lanes `j` with a cell `j + 1`
+    let mut x_s = 0;
+    while x_s < bases.max(1) {
         let n_cells = SPAN.min(w - x_s);
-        let mut c_end = c_begin;
-        while c_end < cols && taps(pixels.full(c_end), w).1 < x_s + SPAN {
-            c_end += 1;
-        }
+        let n_lanes = LANES.min(bases.saturating_sub(x_s));
+        let last_strip = x_s + LANES >= bases;
         let mut tags = [usize::MAX; 2];
         for (row, r) in out_rows.clone().enumerate() {
             let (y0, y1, my) = taps(pixels.full(r), h);
             let s0 = slot::<L>(&mut slots, &mut tags, (y0, y1), cost, grid, (x_s, n_cells));
             let s1 = slot::<L>(&mut slots, &mut tags, (y1, y0), cost, grid, (x_s, n_cells));
-            for (u, (lo, hi)) in upow.iter_mut().zip(slots[s0].iter().zip(&slots[s1])).take(n_cells) {
-                blend(lo, hi, my, &mut u[0]);
-                odd_powers(u);
+            let (lo, hi) = (&slots[s0][(7 - my) / 2], &slots[s1][(my - 1) / 2]);
+            for ((u, &a), &b) in upow[0]
+                .as_flattened_mut()
+                .iter_mut()
+                .zip(lo.as_flattened())
+                .zip(hi.as_flattened())
+            {
+                *u = a * b;
             }
-            for c in c_begin..c_end {
-                let (x0, x1, mx) = taps(pixels.full(c), w);
-                let (ua, ub) = (&upow[x0 - x_s], &upow[x1 - x_s]);
-                let g = &mut scratch.g[0];
-                for ((g, &a), &b) in g.iter_mut().zip(&ua[(7 - mx) / 2]).zip(&ub[(mx - 1) / 2]) {
-                    *g = (a * b).max(G_MIN) as f32;
-                }
-                // The exact fallback's logits: the bilinear interpolation itself, in f64.
-                let exact_col = || {
+            odd_powers(&mut upow);
+            // One pixel's result; `(x0, x1, mx)` its horizontal taps, for the exact form.
+            let mut put = |col: usize, d: f32, u: f32, total: f64, (x0, x1, mx): (usize, usize, usize)| {
+                let (d, u) = if total < FAST_TOTAL_MIN {
                     let (fy, fx) = (my as f64 / 8.0, mx as f64 / 8.0);
-                    let mut col = [0.0f64; L];
-                    for (l, v) in col.iter_mut().enumerate() {
+                    let mut c = [0.0f64; L];
+                    for (l, v) in c.iter_mut().enumerate() {
                         let at = |y: usize, x: usize| cost[l * grid.cells() + y * w + x] as f64;
                         let vert = |x: usize| at(y0, x) + fy * (at(y1, x) - at(y0, x));
                         let (p, q) = (vert(x0), vert(x1));
                         *v = p + fx * (q - p);
                     }
-                    col
+                    exact.pixel(&c, with_u)
+                } else {
+                    (d, u)
                 };
-                let (d, u) = pixel::<L>(&mut scratch, with_u, exact_col);
-                disparity[row * cols + c] = d;
+                disparity[row * cols + col] = d;
                 if with_u {
-                    uncertainty[row * cols + c] = u;
+                    uncertainty[row * cols + col] = u;
+                }
+            };
+            for &q in phases.iter().filter(|_| n_lanes > 0) {
+                let out = lanes::<L, LANES>((&upow[3 - q], 0), (&upow[q], 1), &mut lane, with_u);
+                for i in 0..n_lanes {
+                    let j = x_s + i;
+                    put(column(j, q), out.d[i], out.u[i], out.total[i], (j, j + 1, 2 * q + 1));
                 }
             }
+            let edges = [(x_s == 0, left, 0), (last_strip, right, w - 1)];
+            for (&col, cell) in edges
+                .iter()
+                .filter(|e| e.0)
+                .flat_map(|e| e.1.iter().map(move |c| (c, e.2)))
+            {
+                let at = cell - x_s;
+                let out = lanes::<L, 1>((&upow[3], at), (&upow[0], at), &mut lane, with_u);
+                put(col, out.d[0], out.u[0], out.total[0], (cell, cell, 1));
+            }
         }
-        c_begin = c_end;
+        x_s += LANES;
     }
 }
 
