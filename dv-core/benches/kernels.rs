@@ -62,6 +62,20 @@ fn kernels(c: &mut Criterion) {
             regress::regress_rows::<L>(black_box(&cost), grid, Pixels::Centres, rows, &mut d[..centres], None).unwrap()
         })
     });
+    // The same cost with a level in seven 300 logits down in a third of the cells, as trained
+    // costs have some: terms that far below the rest underflow f32 (slow on x86), not f64.
+    let far: Vec<f32> = (0..L * cells)
+        .map(|i| {
+            if (i / cells) % 7 == 3 && i % 3 == 0 {
+                -300.0
+            } else {
+                cost[i]
+            }
+        })
+        .collect();
+    g.bench_function("regress_far_levels", |b| {
+        b.iter(|| regress::regress::<L>(black_box(&far), grid, &mut d, &mut u).unwrap())
+    });
     // Disparity alone (the base pass needs no uncertainty).
     g.bench_function("regress_disparity_only", |b| {
         b.iter(|| {

@@ -6,23 +6,26 @@
 //!
 //! With the ×4 factor the upsampled logits along disparity are piecewise linear: `D = 0, 1`
 //! take `c₀`, `D = 4k+2 … 4k+5` lie between `c_k` and `c_{k+1}` at fractions
-//! `1/8, 3/8, 5/8, 7/8`, and `D = 4L−2, 4L−1` take `c_{L−1}`. Relative to a bound on the
-//! levels (the larger of the two neighbouring cells' maxima) no upsampled logit is positive,
-//! so no term overflows; when the largest term is lost to underflow (levels ~180 logits apart)
-//! the pixel is redone relative to the largest upsampled logit itself, whose term is exactly 1.
+//! `1/8, 3/8, 5/8, 7/8`, and `D = 4L−2, 4L−1` take `c_{L−1}`. The spatial taps are at
+//! eighths too, so every upsampled logit is a combination of cell levels with weights in
+//! 512ths, and its softmax weight a product of integer powers of one exponential per cell
+//! level, `T = e^{(level − top)/512}` (`top` the cell's largest level): no `exp` per pixel
+//! at all. Relative to the same combination of the cells' tops no weight exceeds 1, so none
+//! overflows; when the largest is lost to underflow (~55 logits below that reference) the
+//! pixel is redone exactly, relative to its largest upsampled logit.
 //!
-//! Speed: every weight is a product of eighth powers of one `exp` per level (see `pixel`), so
-//! a pixel costs `L` `exp`s, not `4L`; every per-pixel loop runs over contiguous arrays with
-//! four-lane partial sums and maxima, so it vectorises with whatever SIMD the target has (SSE2
-//! on any x86-64, NEON on aarch64; with `std` on x86-64 an AVX-512F or AVX2 copy is chosen at
-//! run time, bit-identical). criterion `regress` at 640×480 (`cargo bench -p dv-core --features std
-//! --bench kernels -- regress`): 228 ms for one `exp` per term, 99 ms for a geometric run of
-//! two `exp`s per segment, 86 ms with AVX2, 61 ms with the segment peaks in one loop and every
-//! loop over whole vectors, 51 ms with one `exp` per level and the uncertainty's whole
-//! segments as `d·Σ mass − Σ first`, 45 ms with the bound taken per cell, not per pixel
-//! (34 ms without the uncertainty). The strided reads of the
-//! `[L][h][w]` cost happen once per cell and output row (the vertical interpolation of a tile
-//! of cells), not once per pixel.
+//! Speed: the per-cell exponentials are f64 (so the powers keep f32 accuracy to the end), one
+//! per level and cell per frame; a row of cells gets its vertical interpolation `U` once per
+//! output row; eight consecutive cells' pixels of one column phase then run as the eight
+//! lanes of one vector, every value a plain lane-wise sequence of operations (SSE2 on any
+//! x86-64, NEON on aarch64; with `std` on x86-64 an AVX-512F or AVX2 copy is chosen at run
+//! time, bit-identical). criterion `regress` at 640×480 (`cargo bench -p dv-core --features
+//! std --bench kernels -- regress`): 228 ms for one `exp` per term, 99 ms for a geometric run
+//! of two `exp`s per segment, 86 ms with AVX2, 61 ms with the segment peaks in one loop and
+//! every loop over whole vectors, 51 ms with one `exp` per level and the uncertainty's whole
+//! segments as `d·Σ mass − Σ first`, 45–52 ms with the bound taken per cell (36 ms without
+//! the uncertainty); session 23: 39 ms with the per-cell exponentials and the segments'
+//! sums in closed form, 27 ms with pixels as lanes (20 ms without the uncertainty).
 
 use crate::error::{check_len, Error};
 use crate::grid::{Grid, Pixels, DOWNSAMPLE};
@@ -89,30 +92,34 @@ fn exp_reduced(r: f32, n: f32) -> f32 {
 const EXP64_MIN: f64 = -700.0;
 
 /// `e^x` in f64 for `x ≤ 0` (arguments below [`EXP64_MIN`] clamp to it): `x = n·ln2 + r`,
-/// `|r| ≤ ln2/2`, a degree-10 Taylor polynomial (truncation < 3e-13 relative) and `2^n` put
-/// into the exponent bits. Branch-free, so a loop of them vectorises.
+/// `|r| ≤ ln2/2`, then `e^r = (e^{r/8})⁸`: a degree-6 Taylor polynomial in `r/8` (truncation
+/// < 6e-14 relative, 5e-13 after the three squarings) and `2^n` put into the exponent bits.
+/// Branch-free, so a loop of them vectorises.
 #[inline(always)]
 fn exp64(x: f64) -> f64 {
-    const ROUND: f64 = 6_755_399_441_055_744.0; // 1.5·2⁵²: adding it rounds to an integer
-                                                // ln 2 in two parts (fdlibm's): `n·LN2_HI` is exact for |n| < 2³².
+    // 1.5·2⁵²: adding it rounds to an integer.
+    const ROUND: f64 = 6_755_399_441_055_744.0;
+    // ln 2 in two parts (fdlibm's): `n·LN2_HI` is exact for |n| < 2³².
     const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
     const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
     let x = x.max(EXP64_MIN);
     let n = (x * core::f64::consts::LOG2_E + ROUND) - ROUND;
-    let r = (x - n * LN2_HI) - n * LN2_LO;
-    let mut p = 1.0 / 3_628_800.0;
-    for k in (1..10).rev() {
+    let r = ((x - n * LN2_HI) - n * LN2_LO) * 0.125;
+    let mut p = 1.0 / 720.0;
+    for k in (1..6).rev() {
         p = p * r + 1.0 / FACTORIAL[k];
     }
     p = p * r + 1.0;
+    let p2 = p * p;
+    let p4 = p2 * p2;
     // n + 1023 ∈ [13, 1023] is a normal exponent, read off the mantissa of n + 1023 + 2⁵²
     // and shifted into the exponent field (integer ops, as in `exp_reduced`).
     let bits = (n + (1023.0 + 4_503_599_627_370_496.0)).to_bits() << 52;
-    p * f64::from_bits(bits)
+    p4 * p4 * f64::from_bits(bits)
 }
 
-/// `k!` for `k < 10`, the Taylor coefficients' denominators.
-const FACTORIAL: [f64; 10] = [1.0, 1.0, 2.0, 6.0, 24.0, 120.0, 720.0, 5040.0, 40_320.0, 362_880.0];
+/// `k!` for `k < 6`, the Taylor coefficients' denominators.
+const FACTORIAL: [f64; 6] = [1.0, 1.0, 2.0, 6.0, 24.0, 120.0];
 
 /// Cells a strip of pixels takes its left taps from: one lane each.
 const LANES: usize = 8;
@@ -158,8 +165,13 @@ fn cell_powers<const L: usize>(cost: &[f32], grid: Grid, y: usize, x_s: usize, n
     for row in out[0].iter_mut() {
         // `c − top` is exact in f64 (two f32s), and so is the scaling by a power of two.
         for (v, &t) in row.iter_mut().zip(&top) {
-            *v = exp64((*v - t) * (1.0 / 512.0));
+            *v = (*v - t) * (1.0 / 512.0);
         }
+    }
+    // The exponentials over the whole strip as one run: row by row, a ninth of them would
+    // be a scalar remainder.
+    for v in out[0].as_flattened_mut() {
+        *v = exp64(*v);
     }
     odd_powers(out);
 }
@@ -187,7 +199,7 @@ fn slot<const L: usize>(
 
 /// The four weights `a^{7−2j}·b^{2j+1}` of a segment between levels of `g = a` and `b`.
 #[inline(always)]
-fn segment_terms(a: f32, b: f32) -> [f32; 4] {
+fn segment_terms(a: f64, b: f64) -> [f64; 4] {
     let (a2, b2) = (a * a, b * b);
     let (a3, b3) = (a2 * a, b2 * b);
     let (a5, b5) = (a3 * a2, b3 * b2);
@@ -196,10 +208,10 @@ fn segment_terms(a: f32, b: f32) -> [f32; 4] {
 
 /// `a⁸` (the weight of an end of the disparity range, two values of one level).
 #[inline(always)]
-fn eighth(a: f32) -> f64 {
+fn eighth(a: f64) -> f64 {
     let a2 = a * a;
     let a4 = a2 * a2;
-    (a4 * a4) as f64
+    a4 * a4
 }
 
 /// Below this total (relative to the pixel's reference `R` ≥ every upsampled logit, whose
@@ -220,7 +232,7 @@ const G_MIN: f64 = 1.646_4e-38;
 struct LaneScratch<const L: usize> {
     mass: [[f64; LANES]; L],
     first: [[f64; LANES]; L],
-    g: [[f32; LANES]; L],
+    g: [[f64; LANES]; L],
 }
 
 /// What [`lanes`] gives for each of its pixels.
@@ -254,9 +266,9 @@ fn lanes<const L: usize, const N: usize>(
     with_u: bool,
 ) -> LaneOut<N> {
     let n = L - 1; // segments
-    let g_at = |k: usize| -> [f32; N] {
+    let g_at = |k: usize| -> [f64; N] {
         let (a, b) = (&lo[k][lo_at..lo_at + N], &hi[k][hi_at..hi_at + N]);
-        core::array::from_fn(|i| (a[i] * b[i]).max(G_MIN) as f32)
+        core::array::from_fn(|i| (a[i] * b[i]).max(G_MIN))
     };
     let mut a = g_at(0);
     let e_first = a.map(eighth);
@@ -269,8 +281,8 @@ fn lanes<const L: usize, const N: usize>(
             let (a2, b2) = (a * a, b * b);
             let (a4, b4) = (a2 * a2, b2 * b2);
             let (ab, s2) = (a * b, a2 + b2);
-            let m = (ab * s2 * (a4 + b4)) as f64;
-            let f = m * start + (ab * b2 * (s2 * s2 + (b4 + b4))) as f64;
+            let m = ab * s2 * (a4 + b4);
+            let f = m * start + ab * b2 * (s2 * s2 + (b4 + b4));
             mass[i] += m;
             first[i] += f;
             if with_u {
@@ -321,7 +333,7 @@ fn lanes<const L: usize, const N: usize>(
         let on = if whole < n { 1.0 } else { 0.0 };
         let t = segment_terms(s.g[k][i], s.g[k + 1][i]);
         let start = (4 * k + 2) as f64;
-        half[i] += on * sum4(4, |j| t[j] as f64 * below(d[i], start + j as f64));
+        half[i] += on * sum4(4, |j| t[j] * below(d[i], start + j as f64));
         out.u[i] = (2.0 * half[i] / total[i]) as f32;
     }
     out
@@ -634,7 +646,7 @@ pub const fn maxdisp(levels: usize) -> usize {
 
 #[cfg(test)]
 mod tests {
-    use super::exp_nonpositive;
+    use super::{exp64, exp_nonpositive, EXP64_MIN};
 
     /// The fast exponential against f64 `exp` over its whole domain: 3e-7 relative.
     #[test]
@@ -650,5 +662,22 @@ mod tests {
         assert_eq!(exp_nonpositive(0.0), 1.0);
         assert_eq!(exp_nonpositive(-100.0), 0.0);
         assert_eq!(exp_nonpositive(f32::NEG_INFINITY), 0.0);
+    }
+
+    /// The f64 exponential of the per-cell weights against `exp`: 1e-12 relative over the
+    /// arguments the regression gives it (`(level − top)/512`, clamped at −700).
+    #[test]
+    fn exp64_is_accurate() {
+        let mut worst = 0.0f64;
+        for i in 0..=400_000 {
+            // Dense near 0 (trained costs), then out to the clamp.
+            for x in [-(i as f64) / 400_000.0, -700.0 * i as f64 / 400_000.0] {
+                let rel = (exp64(x) - x.exp()).abs() / x.exp();
+                worst = worst.max(rel);
+            }
+        }
+        assert!(worst < 1e-12, "worst relative error {worst:e}");
+        assert_eq!(exp64(0.0), 1.0);
+        assert_eq!(exp64(-1e6), exp64(EXP64_MIN));
     }
 }
