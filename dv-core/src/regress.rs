@@ -227,12 +227,22 @@ const FAST_TOTAL_MIN: f64 = 1e-24;
 /// a subnormal; a `g` that small only enters terms far below [`FAST_TOTAL_MIN`].
 const G_MIN: f64 = 1.646_4e-38;
 
-/// Per-lane records of the first pass, for the uncertainty's second: each segment's mass and
-/// first moment, and each level's `g`.
+/// Per-lane records of the first pass, for the uncertainty: the sums of mass and first moment
+/// over the segments before each level (all of them at `L − 1`), and each level's `g`.
 struct LaneScratch<const L: usize> {
     mass: [[f64; LANES]; L],
     first: [[f64; LANES]; L],
     g: [[f64; LANES]; L],
+}
+
+impl<const L: usize> LaneScratch<L> {
+    /// Records level `k`'s sums so far and `g` for the first `N` lanes.
+    #[inline(always)]
+    fn record<const N: usize>(&mut self, k: usize, mass: &[f64; N], first: &[f64; N], g: &[f64; N]) {
+        self.mass[k][..N].copy_from_slice(mass);
+        self.first[k][..N].copy_from_slice(first);
+        self.g[k][..N].copy_from_slice(g);
+    }
 }
 
 /// What [`lanes`] gives for each of its pixels.
@@ -256,7 +266,7 @@ struct LaneOut<const N: usize> {
 /// wherever its lane, so one pixel's bits never depend on its neighbours.
 ///
 /// The uncertainty `Σ w·|D − d|` is `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is
-/// zero): whole segments below `d` as `d·mass − first`, one straddling segment term by term.
+/// zero): the whole segments below `d` as `d·M − F` of the running sums, one straddling segment term by term.
 /// Without `with_u` it is skipped (0); a run-time flag, so the row loop exists once.
 #[inline(always)]
 fn lanes<const L: usize, const N: usize>(
@@ -272,28 +282,32 @@ fn lanes<const L: usize, const N: usize>(
     };
     let mut a = g_at(0);
     let e_first = a.map(eighth);
+    // `a²`, `a⁴` carried over: this level's are the last segment's `b²`, `b⁴`.
+    let mut a2: [f64; N] = core::array::from_fn(|i| a[i] * a[i]);
+    let mut a4: [f64; N] = core::array::from_fn(|i| a2[i] * a2[i]);
     let (mut mass, mut first) = ([0.0f64; N], [0.0f64; N]);
     for k in 0..n {
         let b = g_at(k + 1);
         let start = (4 * k + 2) as f64;
+        if with_u {
+            // The sums before segment `k`, and `g_k`, for the uncertainty.
+            s.record(k, &mass, &first, &a);
+        }
         for i in 0..N {
-            let (a, b) = (a[i], b[i]);
-            let (a2, b2) = (a * a, b * b);
-            let (a4, b4) = (a2 * a2, b2 * b2);
-            let (ab, s2) = (a * b, a2 + b2);
-            let m = ab * s2 * (a4 + b4);
-            let f = m * start + ab * b2 * (s2 * s2 + (b4 + b4));
+            let b = b[i];
+            let b2 = b * b;
+            let b4 = b2 * b2;
+            let (ab, s2) = (a[i] * b, a2[i] + b2);
+            let m = ab * s2 * (a4[i] + b4);
             mass[i] += m;
-            first[i] += f;
-            if with_u {
-                (s.mass[k][i], s.first[k][i], s.g[k][i]) = (m, f, a);
-            }
+            first[i] += m * start + ab * b2 * (s2 * s2 + (b4 + b4));
+            (a2[i], a4[i]) = (b2, b4);
         }
         a = b;
     }
     let e_last = a.map(eighth);
     if with_u {
-        s.g[n][..N].copy_from_slice(&a);
+        s.record(n, &mass, &first, &a);
     }
     let last = (4 * L - 2) as f64;
     let total: [f64; N] = core::array::from_fn(|i| 2.0 * (e_first[i] + e_last[i]) + mass[i]);
@@ -306,35 +320,22 @@ fn lanes<const L: usize, const N: usize>(
     if !with_u {
         return out;
     }
-    let below = |d: f64, p: f64| (d - p).max(0.0);
-    let mut half: [f64; N] = core::array::from_fn(|i| {
-        e_first[i] * (below(d[i], 0.0) + below(d[i], 1.0)) + e_last[i] * (below(d[i], last) + below(d[i], last + 1.0))
-    });
-    // `whole` = #{k : 4k + 5 ≤ d} = ⌊(d − 1)/4⌋, by rounding `x − ½` (the 1.5·2⁵² trick, which
-    // vectorises where a cast does not). A tie rounds down to ⌊x⌋ − 1 only at `d = 4x + 1`,
-    // where segment `x` lies wholly above `d` and adds 0 either way.
-    const ROUND: f64 = 6_755_399_441_055_744.0;
-    let whole: [f64; N] = core::array::from_fn(|i| {
-        let x = ((d[i] - 1.0) * 0.25).max(0.0).min(n as f64);
-        (x - 0.5 + ROUND) - ROUND
-    });
-    for ((k, mass), first) in s.mass[..n].iter().enumerate().zip(&s.first[..n]) {
-        let kf = k as f64;
-        for i in 0..N {
-            // Both sides computed, then selected: a select vectorises, a branch does not.
-            let v = d[i] * mass[i] - first[i];
-            half[i] += if kf < whole[i] { v } else { 0.0 };
-        }
-    }
     for i in 0..N {
+        let d = d[i];
+        let below = |p: f64| (d - p).max(0.0);
+        let half = e_first[i] * (below(0.0) + below(1.0)) + e_last[i] * (below(last) + below(last + 1.0));
+        // `whole` = #{k : 4k + 5 ≤ d} = ⌊(d − 1)/4⌋ (the cast saturates d < 1 to 0): their
+        // `Σ (d·mass − first)` is `d·M − F` of the sums before segment `whole`. No
+        // cancellation worth the name in f64: it costs at most ~1e-16·d of the uncertainty.
+        let whole = (((d - 1.0) * 0.25) as usize).min(n);
+        let half = half + (d * s.mass[whole][i] - s.first[whole][i]);
         // The straddling segment is the next one, if there is one (its terms past `d` add 0).
-        let whole = whole[i] as usize;
         let k = whole.min(n - 1);
         let on = if whole < n { 1.0 } else { 0.0 };
         let t = segment_terms(s.g[k][i], s.g[k + 1][i]);
         let start = (4 * k + 2) as f64;
-        half[i] += on * sum4(4, |j| t[j] * below(d[i], start + j as f64));
-        out.u[i] = (2.0 * half[i] / total[i]) as f32;
+        let half = half + on * sum4(4, |j| t[j] * below(start + j as f64));
+        out.u[i] = (2.0 * half / total[i]) as f32;
     }
     out
 }
