@@ -14,9 +14,10 @@
 //! overflows; when the largest is lost to underflow (~55 logits below that reference) the
 //! pixel is redone exactly, relative to its largest upsampled logit.
 //!
-//! Speed: the per-cell exponentials are f64 (so the powers keep f32 accuracy to the end), one
-//! per level and cell per frame; a row of cells gets its vertical interpolation `U` once per
-//! output row; eight consecutive cells' pixels of one column phase then run as the eight
+//! Speed: the per-cell exponentials are f64, and so is everything after them (the powers and
+//! moments keep f64 accuracy, and f64 does not underflow where f32 would), one per level and
+//! cell per frame (an eighth more where strips meet); a row of cells gets its vertical
+//! interpolation `U` once per output row; eight consecutive cells' pixels of one column phase then run as the eight
 //! lanes of one vector, every value a plain lane-wise sequence of operations (SSE2 on any
 //! x86-64, NEON on aarch64; with `std` on x86-64 an AVX-512F or AVX2 copy is chosen at run
 //! time, bit-identical). criterion `regress` at 640×480 (`cargo bench -p dv-core --features
@@ -25,7 +26,10 @@
 //! every loop over whole vectors, 51 ms with one `exp` per level and the uncertainty's whole
 //! segments as `d·Σ mass − Σ first`, 45–52 ms with the bound taken per cell (36 ms without
 //! the uncertainty); session 23: 39 ms with the per-cell exponentials and the segments'
-//! sums in closed form, 27 ms with pixels as lanes (20 ms without the uncertainty).
+//! sums in closed form, 27 ms with pixels as lanes (20 ms without the uncertainty), 25 ms
+//! with the strip's exponentials as one run and f64 moments (no f32 underflow: trained costs
+//! have levels far below the rest), 19.5 ms with the uncertainty from running sums (16 ms
+//! without it; `regress_centres` 7.1 ms).
 
 use crate::error::{check_len, Error};
 use crate::grid::{Grid, Pixels, DOWNSAMPLE};
@@ -215,16 +219,16 @@ fn eighth(a: f64) -> f64 {
 }
 
 /// Below this total (relative to the pixel's reference `R` ≥ every upsampled logit, whose
-/// `e^0 = 1` need not be a term) the fast terms may have lost precision to underflow, and the
-/// pixel is redone exactly ([`Exact`]). At `1e-24 ≈ e^{−55}` every term that can move the
-/// result by 1e-5 px (within `e^{−17}` of the total) is over `e^{−72}`, a normal f32 (from
-/// `e^{−87}`), and so is every factor of it (all are ≤ 1). It takes a pixel whose largest
-/// upsampled logit lies ~55 logits below `R` (steep peaks, ~440 logits over their neighbours,
-/// or cells peaked at levels far apart on floors ~70 logits down), far from trained costs.
+/// `e^0 = 1` need not be a term) the pixel is redone exactly ([`Exact`]). The fast terms are
+/// f64 products of `g`s kept at or above [`G_MIN`]; that floor adds at most `G_MIN` to a term
+/// (every factor is ≤ 1), so on a total ≥ 1e-24 the `4L` terms move by under 3e-12 of it. It
+/// takes a pixel whose largest upsampled logit lies ~55 logits below `R` (steep peaks ~440
+/// logits over their neighbours, or cells peaked at levels far apart on floors ~70 logits
+/// down), far from trained costs.
 const FAST_TOTAL_MIN: f64 = 1e-24;
 
-/// `e^{−87}`: a `g` is kept at or above it (a normal f32), so no product of them starts from
-/// a subnormal; a `g` that small only enters terms far below [`FAST_TOTAL_MIN`].
+/// `e^{−87}`: the floor of every `g`, so that `g⁸ ≥ e^{−696}` and every product of the terms
+/// stays a normal f64 (subnormal arithmetic is slow on x86).
 const G_MIN: f64 = 1.646_4e-38;
 
 /// Per-lane records of the first pass, for the uncertainty: the sums of mass and first moment
@@ -479,8 +483,10 @@ pub fn regress<const L: usize>(
 /// [`regress`] at the pixels of layout `pixels` ([`Pixels::Centres`]: the ones the ×4
 /// reduction reads), rows `out_rows` of that layout only: `disparity` and `uncertainty` hold
 /// exactly those rows (`out_rows.len() × pixels.cols(grid)`); without `uncertainty` it is not
-/// computed (a sixth of the work). Every pixel is computed on its own, so any layout or split
-/// into row bands (one per thread) gives bit-identical values.
+/// computed (about a fifth of the work). Every pixel is computed on its own, so any layout or
+/// split into row bands (one per thread) gives bit-identical values. It needs no heap and
+/// about `1.1·L` KB of stack (53 KB at `L = 48`: a strip's per-cell powers for two cell rows
+/// and one output row, and the lanes' running sums).
 pub fn regress_rows<const L: usize>(
     cost: &[f32],
     grid: Grid,
