@@ -103,9 +103,10 @@ const EXP64_MIN: f64 = -700.0;
 fn exp64(x: f64) -> f64 {
     // 1.5·2⁵²: adding it rounds to an integer.
     const ROUND: f64 = 6_755_399_441_055_744.0;
-    // ln 2 in two parts (fdlibm's): `n·LN2_HI` is exact for |n| < 2³².
-    const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    // ln 2 in two parts (fdlibm's, by their bits): `LN2_HI` has 32 low zero bits, so
+    // `n·LN2_HI` is exact for |n| < 2³².
+    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
     let x = x.max(EXP64_MIN);
     let n = (x * core::f64::consts::LOG2_E + ROUND) - ROUND;
     let r = ((x - n * LN2_HI) - n * LN2_LO) * 0.125;
