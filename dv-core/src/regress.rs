@@ -555,9 +555,9 @@ fn rows<const L: usize>(job: Job<'_>) {
     // eighths, so `e^{(c − R)/8}` is a product of odd powers of per-cell exponentials
     // `T = e^{(level − top)/512}` — vertically `U = T₀^{8−m}·T₁^m = e^{(v − R_v)/64}`, then
     // horizontally `g = U_a^{8−m}·U_b^m`, where `R` is the same interpolation of the cells'
-    // tops (so `R` ≥ every `c_k`, `g ≤ 1`). Everything before `g` is f64 (rounding ~1e-14
-    // relative): an f32 logit would carry ~2e-6 logits of error next to a sharp peak, and with
-    // two near-equal modes far apart the disparity moves ~30 px per logit.
+    // tops (so `R` ≥ every `c_k`, `g ≤ 1`). Everything from the exponentials on is f64
+    // (rounding ~1e-14 relative): an f32 logit would carry ~2e-6 logits of error next to a
+    // sharp peak, and with two near-equal modes far apart the disparity moves ~30 px per logit.
     //
     // Pixels between cells `j` and `j + 1` sit at columns `4j + 2 + q` (`q = 0..4`, weight
     // `(2q + 1)/8` on `j + 1`); a strip takes `LANES` consecutive `j` as lanes, one column
