@@ -264,14 +264,16 @@ struct LaneOut<const N: usize> {
 ///
 /// Segment `k` holds the upsampled logits `(1 − f)·c_k + f·c_{k+1}` at `f = (2j+1)/8`
 /// (`j = 0..4`, `D = 4k + 2 + j`), so relative to `R` each weight is `a^{7−2j}·b^{2j+1}` with
-/// `a = g_k`, `b = g_{k+1}`; the segment's four sum in closed form, `ab(a²+b²)(a⁴+b⁴)`, and
-/// their first moment `Σ_j j·w_j = ab·b²((a²+b²)² + 2b⁴)` (all terms positive: no
-/// cancellation). No term exceeds 1. The ends `D = 0, 1` and `D = 4L−2, 4L−1` weigh `g⁸`.
+/// `a = g_k`, `b = g_{k+1}`; the segment's four terms sum in closed form to
+/// `ab(a²+b²)(a⁴+b⁴)`, and their first moment `Σ_j j·w_j` to `ab·b²((a²+b²)² + 2b⁴)` (all
+/// terms positive: no cancellation). No term exceeds 1. The ends `D = 0, 1` and
+/// `D = 4L−2, 4L−1` weigh `g⁸`.
 /// Every pixel is computed by the same operations in the same order whatever `N` and
 /// wherever its lane, so one pixel's bits never depend on its neighbours.
 ///
 /// The uncertainty `Σ w·|D − d|` is `2·Σ_{D<d} w·(d − D)` (the signed sum about the mean is
-/// zero): the whole segments below `d` as `d·M − F` of the running sums, one straddling segment term by term.
+/// zero): the whole segments below `d` as `d·M − F` of the running sums, then one straddling
+/// segment term by term.
 /// Without `with_u` it is skipped (0); a run-time flag, so the row loop exists once.
 #[inline(always)]
 fn lanes<const L: usize, const N: usize>(

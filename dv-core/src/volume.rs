@@ -62,8 +62,8 @@ impl Element for f16 {
 }
 
 /// Rounds `src` into `dst` (same length; the shorter bounds both) to nearest, ties to even,
-/// exactly as [`f16::from_f32`] does for every f32 (NaNs keep `half`'s quiet bit and top
-/// payload bits).
+/// exactly as [`f16::from_f32`](half::f16::from_f32) does for every f32 (NaNs keep `half`'s
+/// quiet bit and top payload bits).
 ///
 /// Why by hand: `half`'s slice conversion is a hardware one only where it detects F16C or
 /// FP16 at run time, and otherwise (the Pi 4's Cortex-A72, armv7, `no_std` builds) converts one
@@ -106,7 +106,7 @@ pub(crate) fn narrow(src: &[f32], dst: &mut [f16]) {
 }
 
 /// Widens `src` into `dst` (same length; the shorter bounds both), exactly as
-/// [`f16::to_f32`] does for every non-NaN value (a NaN stays a quiet NaN).
+/// [`f16::to_f32`](half::f16::to_f32) does for every non-NaN value (a NaN stays a quiet NaN).
 ///
 /// Why by hand: without the FP16 extension (the Pi 4's Cortex-A72, Cortex-A53/A57, every
 /// armv7 core) `half`'s slice conversion takes its software path, one value at a time with
