@@ -219,6 +219,26 @@ fn eighth(a: f64) -> f64 {
     a4 * a4
 }
 
+/// The two ends of the disparity range (`D = 0, 1` weigh `e_first`, `D = 4L − 2, 4L − 1`
+/// weigh `e_last`) added to the segments' `mass` and first moment: the pixel's total weight
+/// and first moment.
+#[inline(always)]
+fn with_ends<const L: usize>((e_first, e_last): (f64, f64), mass: f64, first: f64) -> (f64, f64) {
+    let last = (4 * L - 2) as f64;
+    (
+        2.0 * (e_first + e_last) + mass,
+        e_first + e_last * (2.0 * last + 1.0) + first,
+    )
+}
+
+/// The ends' share of `Σ_{D<d} w·(d − D)` (see [`with_ends`]).
+#[inline(always)]
+fn ends_below<const L: usize>((e_first, e_last): (f64, f64), d: f64) -> f64 {
+    let last = (4 * L - 2) as f64;
+    let below = |p: f64| (d - p).max(0.0);
+    e_first * (below(0.0) + below(1.0)) + e_last * (below(last) + below(last + 1.0))
+}
+
 /// Below this total (relative to the pixel's reference `R` ≥ every upsampled logit, whose
 /// `e^0 = 1` need not be a term) the pixel is redone exactly ([`Exact`]). The fast terms are
 /// f64 products of `g`s kept at or above [`G_MIN`]; that floor adds at most `G_MIN` to a term
@@ -316,9 +336,10 @@ fn lanes<const L: usize, const N: usize>(
     if with_u {
         s.record(n, &mass, &first, &a);
     }
-    let last = (4 * L - 2) as f64;
-    let total: [f64; N] = core::array::from_fn(|i| 2.0 * (e_first[i] + e_last[i]) + mass[i]);
-    let d: [f64; N] = core::array::from_fn(|i| (e_first[i] + e_last[i] * (2.0 * last + 1.0) + first[i]) / total[i]);
+    let ends: [(f64, f64); N] = core::array::from_fn(|i| (e_first[i], e_last[i]));
+    let sums: [(f64, f64); N] = core::array::from_fn(|i| with_ends::<L>(ends[i], mass[i], first[i]));
+    let total = sums.map(|(total, _)| total);
+    let d = sums.map(|(total, first)| first / total);
     let mut out = LaneOut {
         d: d.map(|d| d as f32),
         u: [0.0; N],
@@ -329,8 +350,7 @@ fn lanes<const L: usize, const N: usize>(
     }
     for i in 0..N {
         let d = d[i];
-        let below = |p: f64| (d - p).max(0.0);
-        let half = e_first[i] * (below(0.0) + below(1.0)) + e_last[i] * (below(last) + below(last + 1.0));
+        let half = ends_below::<L>(ends[i], d);
         // `whole` = #{k : 4k + 5 ≤ d} = ⌊(d − 1)/4⌋ (the cast saturates d < 1 to 0): their
         // `Σ (d·mass − first)` is `d·M − F` of the sums before segment `whole`. No
         // cancellation worth the name in f64: it costs at most ~1e-16·d of the uncertainty.
@@ -341,7 +361,7 @@ fn lanes<const L: usize, const N: usize>(
         let on = if whole < n { 1.0 } else { 0.0 };
         let t = segment_terms(s.g[k][i], s.g[k + 1][i]);
         let start = (4 * k + 2) as f64;
-        let half = half + on * sum4(4, |j| t[j] * below(start + j as f64));
+        let half = half + on * sum4(4, |j| t[j] * (d - (start + j as f64)).max(0.0));
         out.u[i] = (2.0 * half / total[i]) as f32;
     }
     out
@@ -454,15 +474,14 @@ impl<const L: usize> Exact<L> {
     #[cold]
     fn pixel(&mut self, c: &[f64; L], with_u: bool) -> (f32, f32) {
         let n = L - 1;
-        let (e_first, e_last) = self.exact_terms(c);
-        let last = (4 * L - 2) as f64;
-        let total = 2.0 * (e_first + e_last) + sum4(L, |k| self.mass[k]);
-        let d = (e_first + e_last * (2.0 * last + 1.0) + sum4(L, |k| self.first[k])) / total;
+        let ends = self.exact_terms(c);
+        let (total, first) = with_ends::<L>(ends, sum4(L, |k| self.mass[k]), sum4(L, |k| self.first[k]));
+        let d = first / total;
         if !with_u {
             return (d as f32, 0.0);
         }
         let below = |p: f64| (d - p).max(0.0);
-        let mut half = e_first * (below(0.0) + below(1.0)) + e_last * (below(last) + below(last + 1.0));
+        let mut half = ends_below::<L>(ends, d);
         let whole = (((d - 1.0) * 0.25) as usize).min(n);
         half += sum4(whole, |k| d * self.mass[k] - self.first[k]);
         if whole < n {
