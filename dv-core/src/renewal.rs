@@ -16,8 +16,9 @@ pub enum Value {
     Gaussian,
     /// `q_sample(two-hot(d_base), t)` (IGEV's released code).
     QSampleBase,
-    /// `q_sample(r, t)`, `r` starting at two-hot(d_base) and replaced by its noised self each
-    /// step (PCWNet's released code).
+    /// A chain kept in x-space (PCWNet's released code): `r₀ = 2·two-hot(d_base) − 1`, and at
+    /// each renewal `r ← sqrt(ᾱ_t)·r + sqrt(1 − ᾱ_t)·ε` ([`renoise`], no second `2r − 1`
+    /// mapping); the new `r` is the value (DESIGN §1.5).
     QSampleChain,
 }
 
@@ -61,10 +62,18 @@ pub fn update_reliable(
     Ok(())
 }
 
-/// `q_sample(p, t) = sqrt(ᾱ_t)·(2p − 1) + sqrt(1 − ᾱ_t)·ε` of one element.
+/// `q_sample(p, t) = sqrt(ᾱ_t)·(2p − 1) + sqrt(1 − ᾱ_t)·ε` of one element of a clean
+/// (unsigned) two-hot `p`.
 #[inline]
 pub fn q_sample(p: f32, eps: f32, sqrt_ab: f32, sqrt_one_minus_ab: f32) -> f32 {
-    sqrt_ab * (2.0 * p - 1.0) + sqrt_one_minus_ab * eps
+    renoise(2.0 * p - 1.0, eps, sqrt_ab, sqrt_one_minus_ab)
+}
+
+/// `sqrt(ᾱ_t)·x + sqrt(1 − ᾱ_t)·ε` of one element already in x-space: the chained renewal's
+/// step ([`Value::QSampleChain`]).
+#[inline]
+pub fn renoise(x: f32, eps: f32, sqrt_ab: f32, sqrt_one_minus_ab: f32) -> f32 {
+    sqrt_ab * x + sqrt_one_minus_ab * eps
 }
 
 /// `x ← where(reliable, x, value)`, `x` and `value` `[L][cells]`, `reliable` `[cells]`.

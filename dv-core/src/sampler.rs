@@ -172,7 +172,8 @@ impl<'b, const L: usize> Sampler<'b, L> {
             Start::Gaussian => noise.fill_gaussian(ws.state)?,
         }
         if cfg.renewal.map(|r| r.value) == Some(Value::QSampleChain) {
-            twohot::encode(ws.reduced_base, L, false, ws.chain)?;
+            // The chain starts signed, in x-space (DESIGN §1.5).
+            twohot::encode(ws.reduced_base, L, true, ws.chain)?;
         }
         ws.reliable.fill(0.0);
 
@@ -271,7 +272,7 @@ impl<'b, const L: usize> Sampler<'b, L> {
             Value::QSampleChain => {
                 noise.fill_gaussian(ws.noise)?;
                 for (r, &z) in ws.chain.iter_mut().zip(ws.noise.iter()) {
-                    *r = renewal::q_sample(*r, z, sa, sb);
+                    *r = renewal::renoise(*r, z, sa, sb);
                 }
                 ws.chain
             }
