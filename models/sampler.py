@@ -38,6 +38,14 @@ PRESETS = {
     "paper": Config(5, "gaussian", "state", "gaussian", 1.0, 3.0, [0.5, 0, 0, 0, 0.2, 0.3]),
     "no-iteration": Config(1, "gaussian", "filter", None, 1.0, 3.0, [0.0, 1.0]),
 }
+# The shipped bundle's default (model.toml): 3 steps from two-hot(d_base), no renewal, the last
+# step alone (``dv --steps 3 --no-renewal --no-integration``).
+BUNDLE_DEFAULT = Config(3, "twohot", "filter", None, 1.0, 3.0, [0.0, 0.0, 0.0, 1.0])
+
+
+def config(method: str) -> Config:
+    """A preset by name, or ``bundle-default``."""
+    return BUNDLE_DEFAULT if method == "bundle-default" else PRESETS[method]
 
 
 @dataclass
@@ -90,7 +98,8 @@ def sample(volume: torch.Tensor, base_agg, dv_agg, bias_table: torch.Tensor, cfg
         x = (2 * net.twohot(d_base) - 1)[0]
     else:
         x = noise.gaussian(shape)
-    chain = net.twohot(d_base)[0] if cfg.renewal == "qsample_chain" else None
+    # PCWNet's chained renewal lives in x-space from the start (DESIGN §1.5).
+    chain = (2 * net.twohot(d_base) - 1)[0] if cfg.renewal == "qsample_chain" else None
     reliable = torch.zeros(1, h, w, dtype=torch.bool)
     steps = []
     for i, (t, t_next) in enumerate(net.ddim_pairs(cfg.steps)):
@@ -120,7 +129,7 @@ def sample(volume: torch.Tensor, base_agg, dv_agg, bias_table: torch.Tensor, cfg
         elif cfg.renewal == "qsample_base":
             value = sa * (2 * net.twohot(d_base)[0] - 1) + sb * noise.gaussian(shape)
         else:
-            chain = sa * (2 * chain - 1) + sb * noise.gaussian(shape)
+            chain = sa * chain + sb * noise.gaussian(shape)
             value = chain
         x = torch.where(reliable, x, value)
     return out[0], u[0], steps
