@@ -47,13 +47,13 @@ class Model:
 
     @torch.no_grad()
     def run(self, left: np.ndarray, right: np.ndarray, method: str, seed: int = 0, noise: sampler.Noise | None = None):
-        """Disparity [H,W] of one pair with ``method`` = ``base`` or a sampler preset name."""
+        """Disparity [H,W] of one pair with ``method`` = ``base``, a sampler preset name or ``bundle-default``."""
         h, w = left.shape[:2]
         vol = self.volume(self.pad(left), self.pad(right))
         if method == "base":
             d, _ = net.regress(self.base(vol))
             return d[0, :h, :w].numpy()
-        cfg = sampler.PRESETS[method] if isinstance(method, str) else method
+        cfg = sampler.config(method) if isinstance(method, str) else method
         d, _, _ = sampler.sample(vol, self.base, self.dv, self.bias, cfg, noise or sampler.Noise(seed))
         return d[:h, :w].numpy()
 

@@ -1,4 +1,4 @@
-"""CI smoke test of the whole recipe at a tiny size: generate a few scenes, train the base and
+"""CI smoke test of the whole recipe at a tiny size: check the pinned test split, generate a few scenes, train the base and
 the DV stage for 2 iterations each (the DV stage on the base's own answers), export, and
 check every exported graph against PyTorch in onnxruntime (max abs diff printed; fails
 above 1e-3), then write the int8 variants (``models.quantize``: the aggregators', none for the
@@ -25,9 +25,10 @@ def main() -> None:
     a = p.parse_args()
     shutil.rmtree(a.out, ignore_errors=True)
     os.makedirs(a.out)
+    synth.check_split("test", 2)  # the pinned test split still renders as committed
     synth.write_split("test", 3, f"{a.out}/data", 64, 128)
     assert len(os.listdir(f"{a.out}/data")) == 3
-    common = ["--out", f"{a.out}/run", "--iters", "2", "--height", "64", "--width", "128", "--pool", "4", "--batch", "2", "--log-every", "1"]
+    common = ["--out", f"{a.out}/run", "--iters", "2", "--height", "64", "--width", "128", "--pool", "4", "--batch", "2", "--log-every", "1", "--val-count", "2", "--val-every", "1"]
     for stage in ("base", "dv"):
         # The DV stage noises the base's own answer in every batch (`--base-filter`'s path).
         extra = ["--base-filter", "1"] if stage == "dv" else []

@@ -1,21 +1,36 @@
-"""Procedural stereo scenes: layered slanted planes with real occlusions.
+"""Procedural stereo scenes that look like a real rectified camera's (generator version 2).
 
-Every layer is a shape (polygon, ellipse, thin bar, or the full-frame background) carrying a
-slanted disparity plane ``d(x, y) = a·x + b·y + c`` and a texture, both defined in *left*
-image coordinates. Both views are rendered by inverse mapping with a per-pixel z-buffer on
-disparity (larger = nearer): for a right pixel ``xr`` the layer point it sees solves
-``xl − d(xl, y) = xr``, i.e. ``xl = (xr + b·y + c) / (1 − a)``. So the right view is exactly
-the left scene seen from the second camera: occlusions, disocclusions and the out-of-frame
-band are physical, not painted. No real benchmark images are used anywhere.
+A scene is 3–11 layers (the background, then polygons, ellipses and 1–6 px bars), each a
+*curved* surface: its disparity is a slanted plane plus a quadratic bowl plus a smooth
+deformation, ``D(x, y)`` in left-image coordinates, with ``|∂D/∂x| ≤ 0.4`` so every surface maps
+one-to-one between the views. Both views are rendered by inverse mapping with a per-pixel
+z-buffer on disparity (larger = nearer): a right pixel ``xr`` sees the layer point ``xl`` that
+solves ``xl − D(xl, y) = xr`` (fixed-point iteration, a contraction), so occlusions,
+disocclusions and the out-of-frame band are physical, not painted.
 
-Deterministic per seed; splits use disjoint seed ranges (see ``SPLITS``).
+What a real rig adds, and this generator models:
+- disparities as a 640-px-wide camera sees them: a scene's nearest surface log-uniform in
+  16–160 px (2.5–25 % of that width), the background at 2–35 % of it;
+- textures: real photographs (``models/textures/``, public domain / CC0, no benchmark images)
+  on most surfaces, value noise, stripes and checkers, and large near-textureless walls with
+  only smooth shading;
+- non-Lambertian highlights that do not move with the surface (a specular blob at another
+  disparity in each view);
+- per view: exposure and white balance, gamma, vignetting, defocus or motion blur, shot and
+  read noise, JPEG artefacts;
+- a rectification error on the right view: a vertical shift up to ±1 px and a rotation up to
+  ±0.15° about the image centre (the ground truth stays the left view's horizontal disparity).
 
-    python -m models.synth --split test --count 20 --out data/synthetic/test
+No benchmark images are used anywhere. Deterministic per seed; splits use disjoint seed ranges
+(see ``SPLITS``); ``models/splits/*.sha256`` pin the validation and test splits.
+
+    python -m models.synth --split test --count 50 --out data/synthetic/test
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 from dataclasses import dataclass
 
@@ -23,6 +38,8 @@ import numpy as np
 
 # Disjoint seed ranges per split: a scene is identified by its seed alone.
 SPLITS = {"train": (0, 1_000_000), "val": (1_000_000, 1_100_000), "test": (2_000_000, 2_100_000)}
+# The camera width whose disparity statistics the scenes follow (a crop of such a frame).
+CAMERA_WIDTH = 640
 
 
 @dataclass
@@ -35,14 +52,14 @@ class Scene:
     occlusion: np.ndarray  # H×W bool, True where the left pixel is not visible in the right view
 
 
-def _value_noise(rng: np.random.Generator, h: int, w: int, octaves: int) -> np.ndarray:
+def _value_noise(rng: np.random.Generator, h: int, w: int, octaves: int, first: int = 2) -> np.ndarray:
     """Multi-octave value noise in [0, 1] (bilinear upsampling of random grids)."""
     import cv2
 
     out = np.zeros((h, w), np.float32)
     amp, total = 1.0, 0.0
     for o in range(octaves):
-        cells = 2 ** (o + 2)
+        cells = 2 ** (o + first)
         grid = rng.random((cells + 1, cells * w // h + 2)).astype(np.float32)
         out += amp * cv2.resize(grid, (w, h), interpolation=cv2.INTER_LINEAR if o < 3 else cv2.INTER_CUBIC)
         total += amp
@@ -55,56 +72,39 @@ def _value_noise(rng: np.random.Generator, h: int, w: int, octaves: int) -> np.n
 _PHOTOS: list[np.ndarray] | None = None
 
 
-def _package_photos() -> list[np.ndarray]:
-    """Non-stereo photos shipped inside installed packages (matplotlib's / scikit-image's samples).
-
-    Optional: returns an empty list when no such package is installed."""
+def _photos() -> list[np.ndarray]:
+    """The committed texture photographs (``models/textures/``)."""
     global _PHOTOS
-    if _PHOTOS is not None:
-        return _PHOTOS
-    import glob
+    if _PHOTOS is None:
+        from . import textures
 
-    from PIL import Image
-
-    paths: list[str] = []
-    for mod in ("skimage", "matplotlib"):
-        try:
-            pkg = __import__(mod)
-        except ImportError:
-            continue
-        root = os.path.dirname(pkg.__file__)
-        for ext in ("png", "jpg"):
-            paths += glob.glob(os.path.join(root, "**", f"*.{ext}"), recursive=True)
-    photos = []
-    for p in sorted(paths):
-        try:
-            im = Image.open(p).convert("RGB")
-        except Exception:  # noqa: BLE001 - any unreadable sample is skipped
-            continue
-        if min(im.size) >= 200:
-            photos.append(np.asarray(im, np.float32) / 255.0)
-    _PHOTOS = photos
-    return photos
+        _PHOTOS = textures.load()
+    return _PHOTOS
 
 
-def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    """A texture in [0,1]^3 of size h×w: noise, repetitive stripes, flat colour, or a photo crop."""
+def _texture(rng: np.random.Generator, h: int, w: int, background: bool) -> np.ndarray:
+    """A texture in [0,1]^3 of size h×w: a photo crop, noise, stripes, checkers, or a wall."""
     import cv2
 
-    kind = rng.choice(["noise", "noise", "stripes", "flat", "checker", "photo"], p=[0.3, 0.15, 0.15, 0.12, 0.08, 0.2])
+    kinds = ["photo", "noise", "stripes", "checker", "wall"]
+    p = [0.2, 0.15, 0.05, 0.05, 0.55] if background else [0.5, 0.2, 0.08, 0.07, 0.15]
+    kind = rng.choice(kinds, p=p)
     colour = rng.random(3).astype(np.float32)
     colour2 = rng.random(3).astype(np.float32)
     if kind == "photo":
-        photos = _package_photos()
-        if photos:
-            ph = photos[rng.integers(len(photos))]
-            scale = rng.uniform(0.5, 2.0)
-            ph = cv2.resize(ph, None, fx=scale, fy=scale)
-            ph = np.tile(ph, (h // ph.shape[0] + 1, w // ph.shape[1] + 1, 1))
-            y0 = rng.integers(ph.shape[0] - h + 1)
-            x0 = rng.integers(ph.shape[1] - w + 1)
-            return np.ascontiguousarray(ph[y0 : y0 + h, x0 : x0 + w])
-        kind = "noise"
+        photos = _photos()
+        ph = photos[rng.integers(len(photos))]
+        scale = float(np.exp(rng.uniform(np.log(0.4), np.log(2.0))))
+        ph = cv2.resize(ph, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+        if rng.random() < 0.5:
+            ph = ph[:, ::-1]
+        if rng.random() < 0.3:  # desaturated or recoloured, as real materials vary
+            g = ph.mean(2, keepdims=True)
+            ph = g * colour * 1.5 if rng.random() < 0.5 else g.repeat(3, 2)
+        ph = np.tile(ph, (h // ph.shape[0] + 1, w // ph.shape[1] + 1, 1))
+        y0 = rng.integers(ph.shape[0] - h + 1)
+        x0 = rng.integers(ph.shape[1] - w + 1)
+        return np.clip(np.ascontiguousarray(ph[y0 : y0 + h, x0 : x0 + w]), 0, 1)
     if kind == "noise":
         n = _value_noise(rng, h, w, int(rng.integers(3, 7)))
         fine = rng.random((h, w)).astype(np.float32)
@@ -121,8 +121,10 @@ def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
         p = int(rng.integers(4, 20))
         s = (((yy // p) + (xx // p)) % 2).astype(np.float32)
         return s[..., None] * colour + (1 - s[..., None]) * colour2
-    flat = np.broadcast_to(colour, (h, w, 3)).astype(np.float32)
-    return flat + 0.01 * rng.standard_normal((h, w, 3)).astype(np.float32)
+    # A wall: one colour, smooth shading, faint grain (near textureless, as painted walls are).
+    shade = 0.75 + 0.25 * _value_noise(rng, h, w, 2, first=0)
+    grain = rng.uniform(0.002, 0.02) * rng.standard_normal((h, w, 1)).astype(np.float32)
+    return np.clip(colour * shade[..., None] + grain, 0, 1)
 
 
 def _shape_mask(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
@@ -149,16 +151,73 @@ def _shape_mask(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return m.astype(bool)
 
 
-def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180.0, photometric_strength: float = 0.35) -> Scene:
-    """Render the scene with this seed at ``height``×``width``; disparities up to ``max_disp``.
+def _surface(rng: np.random.Generator, h: int, wide: int, c: float, curved: bool) -> np.ndarray:
+    """A layer's disparity ``D(x, y)`` on the widened left grid, mean ``c``, ``|∂D/∂x| ≤ 0.4``."""
+    yy, xx = np.mgrid[0:h, 0:wide].astype(np.float32)
+    u, v = xx / wide - 0.5, yy / h - 0.5
+    # Slant proportional to the depth (a tilted surface's disparity gradient scales with d).
+    d = rng.uniform(-0.3, 0.3) * c * u * 2 + rng.uniform(-0.3, 0.3) * c * v * 2
+    if curved:
+        q = rng.uniform(-0.4, 0.4, 3) * c
+        d += q[0] * (u * u - 1 / 12) + q[1] * (v * v - 1 / 12) + q[2] * u * v
+        d += rng.uniform(0, 0.15) * c * (_value_noise(rng, h, wide, 2, first=0) - 0.5)
+    d += c
+    # Cap the horizontal slope so the views map one-to-one and the iteration contracts.
+    gx = np.abs(np.diff(d, axis=1)).max() if wide > 1 else 0.0
+    if gx > 0.4:
+        d = c + (d - c) * (0.4 / gx)
+    return d
 
-    ``photometric_strength`` scales the per-view gain/gamma/noise differences (0 = identical sensors)."""
+
+def _row_sample(a: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``a[y, x]`` with linear interpolation along each row (``x`` float, same shape as the rows)."""
+    x = np.clip(x, 0, a.shape[1] - 1)
+    x0 = np.floor(x).astype(np.int64)
+    x1 = np.minimum(x0 + 1, a.shape[1] - 1)
+    f = (x - x0).astype(np.float32)
+    return np.take_along_axis(a, x0, 1) * (1 - f) + np.take_along_axis(a, x1, 1) * f
+
+
+def _camera(rng: np.random.Generator, img: np.ndarray, scene_gain: float) -> np.ndarray:
+    """One view's sensor and optics: exposure and white balance, vignetting, gamma, blur, noise."""
+    import cv2
+
+    h, w = img.shape[:2]
+    img = img * scene_gain * rng.uniform(0.85, 1.15) * rng.uniform(0.94, 1.06, 3).astype(np.float32)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    r2 = ((xx - w / 2 + rng.uniform(-0.1, 0.1) * w) ** 2 + (yy - h / 2) ** 2) / (0.25 * (w * w + h * h))
+    img = img * (1 - rng.uniform(0, 0.35) * r2)[..., None]
+    img = np.clip(img, 0, 1) ** rng.uniform(0.85, 1.15)
+    blur = rng.random()
+    if blur < 0.45:
+        img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.2))
+    elif blur < 0.55:  # motion blur along a random direction
+        n = int(rng.integers(2, 5))
+        k = np.zeros((2 * n + 1, 2 * n + 1), np.float32)
+        ang = rng.uniform(0, np.pi)
+        for s in np.linspace(-n, n, 4 * n + 1):
+            k[int(round(n + s * np.sin(ang))), int(round(n + s * np.cos(ang)))] = 1
+        img = cv2.filter2D(img, -1, k / k.sum())
+    shot, read = rng.uniform(0, 0.002), rng.uniform(0.001, 0.006)
+    img = img + rng.standard_normal(img.shape).astype(np.float32) * np.sqrt(shot * np.clip(img, 0, 1) + read * read)
+    out = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+    if rng.random() < 0.5:
+        ok, enc = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(40, 96))])
+        out = cv2.imdecode(enc, cv2.IMREAD_UNCHANGED)
+    return out
+
+
+def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180.0) -> Scene:
+    """Render the scene with this seed at ``height``×``width``; disparities below ``max_disp``."""
     import cv2
 
     rng = np.random.default_rng(seed)
     h, w = height, width
-    scene_max = rng.uniform(0.15, 1.0) * max_disp
+    near = min(float(np.exp(rng.uniform(np.log(0.025), np.log(0.25)))) * CAMERA_WIDTH, max_disp)
+    far = rng.uniform(0.02, 0.35) * near
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    pad = int(np.ceil(near * 1.6)) + 8
+    wide = w + pad
 
     left = np.zeros((h, w, 3), np.float32)
     right = np.zeros((h, w, 3), np.float32)
@@ -166,37 +225,43 @@ def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180
     z_right = np.full((h, w), -np.inf, np.float32)
     id_left = np.full((h, w), -1, np.int32)
     id_right = np.full((h, w), -1, np.int32)
-    # Right view: for a visible pair, the right pixel sees the same layer at the same disparity.
     n_layers = int(rng.integers(3, 12))
     for layer in range(n_layers):
         background = layer == 0
-        c_lo = 0.0 if background else 0.1 * scene_max
-        c = rng.uniform(c_lo, 0.35 * scene_max if background else scene_max)
-        # Slant: keep |a| < 0.5 so 1 − a stays far from zero and the plane maps one-to-one.
-        a = rng.uniform(-0.3, 0.3) * (c / max(w, 1)) * 2
-        b = rng.uniform(-0.3, 0.3) * (c / max(h, 1)) * 2
-        c0 = c - a * w / 2 - b * h / 2
+        # Inverse depth uniform between the background and the nearest surface.
+        c = far if background else rng.uniform(far, near)
+        d_wide = np.clip(_surface(rng, h, wide, c, curved=rng.random() < 0.6), 0.0, max_disp)
         # Shapes and textures live in left coordinates on a frame widened to the right, so the
         # right camera sees scene parts that lie beyond the left image's right edge.
-        pad = int(np.ceil(scene_max)) + 8
-        wide = w + pad
         mask = np.ones((h, wide), bool) if background else _shape_mask(rng, h, wide)
-        tex = _texture(rng, h, wide + pad)
-        d_l = np.clip(a * xx + b * yy + c0, 0.0, max_disp)
+        tex = _texture(rng, h, wide, background)
+        if rng.random() < 0.3:  # smooth shading attached to the surface (seen alike by both views)
+            tex = tex * (0.6 + 0.4 * _value_noise(rng, h, wide, 2, first=0))[..., None]
+        d_l = d_wide[:, :w]
         vis = mask[:, :w] & (d_l > z_left)
         z_left[vis] = d_l[vis]
         id_left[vis] = layer
-        left[vis] = tex[:, pad:][:h, :w][vis]
-        # Right view by inverse mapping of the plane.
-        xl = (xx + b * yy + c0) / (1.0 - a)
-        d_r = np.clip(a * xl + b * yy + c0, 0.0, max_disp)
+        left[vis] = tex[:, :w][vis]
+        # Right view: solve xl = xr + D(xl, y) by fixed-point iteration (|∂D/∂x| ≤ 0.4).
+        xl = xx + c
+        for _ in range(10):
+            xl = xx + _row_sample(d_wide, xl)
+        d_r = _row_sample(d_wide, xl)
         inside = (xl >= 0) & (xl <= wide - 1)
         xl_i = np.clip(np.rint(xl), 0, wide - 1).astype(np.int32)
         m_r = inside & mask[yy.astype(np.int32), xl_i] & (d_r > z_right)
-        samp = cv2.remap(tex, (xl + pad).astype(np.float32), yy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        samp = cv2.remap(tex, xl.astype(np.float32), yy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         z_right[m_r] = d_r[m_r]
         id_right[m_r] = layer
         right[m_r] = samp[m_r]
+        if rng.random() < 0.25:  # a specular highlight: it moves with the light, not the surface
+            y0, x0 = rng.uniform(0, h), rng.uniform(0, w)
+            rad = rng.uniform(3, 0.2 * h)
+            amp = rng.uniform(0.3, 0.8)
+            shift = c * rng.uniform(0.3, 0.7)
+            for img, m, dx in ((left, vis, 0.0), (right, m_r, shift)):
+                blob = amp * np.exp(-((xx - x0 + dx) ** 2 + (yy - y0) ** 2) / (2 * rad * rad))
+                img[m] += blob[m][:, None]
 
     disp = z_left.astype(np.float32)
     xr = np.rint(xx - disp).astype(np.int32)
@@ -205,17 +270,22 @@ def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180
     seen[in_frame] = id_right[yy.astype(np.int32)[in_frame], xr[in_frame]] == id_left[in_frame]
     occlusion = ~seen
 
-    # Photometric differences between the views: gain, gamma, blur, sensor noise.
-    def photometric(img: np.ndarray) -> np.ndarray:
-        k = photometric_strength
-        img = img * (1 + k * rng.uniform(-0.2, 0.2, 3)).astype(np.float32)
-        img = np.clip(img, 0, 1) ** (1 + k * rng.uniform(-0.2, 0.25))
-        if rng.random() < 0.4:
-            img = cv2.GaussianBlur(img, (0, 0), 0.3 + k * rng.uniform(0, 0.9))
-        img = img + rng.normal(0, k * rng.uniform(0, 0.03), img.shape).astype(np.float32)
-        return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+    # Rectification error: the right view shifted vertically and rotated slightly.
+    if rng.random() < 0.7:
+        ang = rng.uniform(-0.15, 0.15)
+        m = cv2.getRotationMatrix2D((w / 2, h / 2), ang, 1.0)
+        m[1, 2] += rng.uniform(-1.0, 1.0)
+        right = cv2.warpAffine(right, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    gain = rng.uniform(0.7, 1.2)
+    return Scene(_camera(rng, left, gain), _camera(rng, right, gain), disp, occlusion)
 
-    return Scene(photometric(left), photometric(right), disp, occlusion)
+
+def scene_hash(s: Scene) -> str:
+    """SHA-256 of a scene's four arrays (pins a split: see ``models/splits/``)."""
+    hsh = hashlib.sha256()
+    for a in (s.left, s.right, s.disparity, s.occlusion):
+        hsh.update(np.ascontiguousarray(a).tobytes())
+    return hsh.hexdigest()
 
 
 def scenes(split: str, count: int, height: int = 128, width: int = 320):
@@ -289,15 +359,45 @@ def add_split_args(p: argparse.ArgumentParser, count: int) -> None:
     p.add_argument("--width", type=int, default=320)
 
 
+SPLIT_HASHES = os.path.join(os.path.dirname(__file__), "splits")
+
+
+def split_hashes(split: str, count: int, height: int = 128, width: int = 320) -> list[str]:
+    """``seed sha256`` lines of a split's first ``count`` scenes."""
+    lo, _ = SPLITS[split]
+    return [f"{lo + i} {scene_hash(s)}" for i, s in enumerate(scenes(split, count, height, width))]
+
+
+def check_split(split: str, count: int | None = None) -> None:
+    """Raises if the generator no longer renders the pinned ``models/splits/<split>.sha256``."""
+    with open(os.path.join(SPLIT_HASHES, f"{split}.sha256")) as f:
+        pinned = f.read().split("\n")[1:]  # the first line names the size
+    pinned = [p for p in pinned if p][:count]
+    got = split_hashes(split, len(pinned))
+    bad = [p.split()[0] for p, g in zip(pinned, got) if p != g]
+    if bad:
+        raise SystemExit(f"the generator changed: {split} seeds {', '.join(bad)} no longer match {SPLIT_HASHES}")
+
+
 def main() -> None:
-    """Command line: write a split to disk, or a contact sheet."""
+    """Command line: write a split to disk, a contact sheet, or a split's pinned hashes."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_split_args(p, 20)
     p.add_argument("--out", default="data/synthetic/test")
     p.add_argument("--contact-sheet", help="write a contact-sheet PNG instead of a split")
+    p.add_argument("--pin", action="store_true", help="write models/splits/<split>.sha256 instead")
+    p.add_argument("--check", action="store_true", help="check the split against its pinned hashes")
     a = p.parse_args()
     if a.contact_sheet:
         contact_sheet(a.contact_sheet, a.split, a.count, a.height, a.width)
+    elif a.pin:
+        os.makedirs(SPLIT_HASHES, exist_ok=True)
+        with open(os.path.join(SPLIT_HASHES, f"{a.split}.sha256"), "w") as f:
+            f.write(f"# {a.split}: {a.height}x{a.width}, generator version 2 (seed sha256 of left, right, disparity, occlusion)\n")
+            f.write("\n".join(split_hashes(a.split, a.count, a.height, a.width)) + "\n")
+    elif a.check:
+        check_split(a.split, a.count)
+        print(f"{a.split}: the first {a.count} scenes match their pinned hashes")
     else:
         write_split(a.split, a.count, a.out, a.height, a.width)
 

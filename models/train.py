@@ -128,6 +128,8 @@ def main() -> None:
         default=0.0,
         help="dv stage: share of batches whose filter noises the base network's answer instead of the ground truth",
     )
+    p.add_argument("--val-every", type=int, default=250, help="log a validation row every N iterations (0: never)")
+    p.add_argument("--val-count", type=int, default=16, help="validation scenes per row")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", default="cpu")
     a = p.parse_args()
@@ -193,7 +195,20 @@ def main() -> None:
         torch.save(state, ckpt_path + ".tmp")
         os.replace(ckpt_path + ".tmp", ckpt_path)
 
+    def validate(it: int) -> None:
+        """A validation-curve row: the stage's own output on the first val scenes."""
+        if a.stage == "match" or not a.val_every:
+            return
+        from . import evaluate
+        from .pipeline import Model
+
+        save(it)
+        method = "base" if a.stage == "base" else "bundle-default"
+        r = evaluate.evaluate(Model(ckpt_path), [method], "val", a.val_count, a.height, a.width, False)[method]
+        emit(f"val iter {it} {method} epe {r['epe']:.3f} bad2 {r['bad2']:.4f} bad3 {r['bad3']:.4f} scenes {a.val_count}")
+
     it = start_it
+    validate(it)  # the curve's first point: where this run starts
     while it < a.iters and time.time() - t0 < a.minutes * 60:
         # Step decay: lr/4 for the last third of the iteration or time budget.
         late = it > 2 * a.iters // 3 or time.time() - t0 > a.minutes * 40
@@ -273,6 +288,8 @@ def main() -> None:
             run_loss, run_epe, run_ce, run_corr, n = 0.0, 0.0, 0.0, 0.0, 0
         if it % a.ckpt_every == 0:
             save(it)
+        if a.val_every and it % a.val_every == 0:
+            validate(it)
     save(it)
     print(f"stopped at iteration {it}")
 
