@@ -18,6 +18,7 @@ What a real rig adds, and this generator models:
   disparity in each view);
 - per view: exposure and white balance, gamma, vignetting, defocus or motion blur, shot and
   read noise, JPEG artefacts;
+- monochrome rigs (a third of the scenes are grey in all three channels);
 - a rectification error on the right view: a vertical shift up to ±1 px and a rotation up to
   ±0.15° about the image centre (the ground truth stays the left view's horizontal disparity).
 
@@ -277,7 +278,10 @@ def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180
         m[1, 2] += rng.uniform(-1.0, 1.0)
         right = cv2.warpAffine(right, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     gain = rng.uniform(0.7, 1.2)
-    return Scene(_camera(rng, left, gain), _camera(rng, right, gain), disp, occlusion)
+    views = [_camera(rng, left, gain), _camera(rng, right, gain)]
+    if rng.random() < 0.35:  # a monochrome rig (as most depth cameras are): grey in all channels
+        views = [np.repeat((v @ np.float32([0.299, 0.587, 0.114]) + 0.5).astype(np.uint8)[..., None], 3, 2) for v in views]
+    return Scene(views[0], views[1], disp, occlusion)
 
 
 def scene_hash(s: Scene) -> str:
