@@ -32,6 +32,18 @@ pub fn auto_range(values: &[f32]) -> (f32, f32) {
     (0.0, hi.max(1.0))
 }
 
+/// `(0, the 99th percentile)` of the finite values: a range a few stray pixels cannot flatten
+/// (real pairs without ground truth have some).
+pub fn robust_range(values: &[f32]) -> (f32, f32) {
+    let mut v: Vec<f32> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    if v.is_empty() {
+        return (0.0, 1.0);
+    }
+    let k = (v.len() - 1) * 99 / 100;
+    let (_, hi, _) = v.select_nth_unstable_by(k, f32::total_cmp);
+    (0.0, hi.max(1.0))
+}
+
 /// Height of the legend strip: a 3-row gap, a 12-row gradient, tick marks at quarters.
 pub const LEGEND_ROWS: usize = 20;
 
@@ -82,6 +94,17 @@ mod tests {
         let luma = |c: [u8; 3]| 0.299 * c[0] as f32 + 0.587 * c[1] as f32 + 0.114 * c[2] as f32;
         let l: Vec<f32> = (0..=100).map(|i| luma(color(i as f32 / 100.0))).collect();
         assert!(l.windows(2).all(|w| w[1] >= w[0] - 0.5), "{l:?}");
+    }
+
+    #[test]
+    fn robust_range_ignores_a_stray_percent() {
+        let mut v: Vec<f32> = (0..1000).map(|i| i as f32 / 10.0).collect(); // 0 .. 99.9
+        v.extend([5000.0; 5]); // stray pixels (0.5 %)
+        v.push(f32::NAN);
+        let (lo, hi) = robust_range(&v);
+        assert_eq!(lo, 0.0);
+        assert!((98.0..100.0).contains(&hi), "{hi}");
+        assert_eq!(robust_range(&[f32::NAN]), (0.0, 1.0));
     }
 
     #[test]

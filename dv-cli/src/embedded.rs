@@ -36,3 +36,19 @@ pub const SAMPLE_LEFT: &[u8] = include_bytes!("../assets/sample/left.png");
 pub const SAMPLE_RIGHT: &[u8] = include_bytes!("../assets/sample/right.png");
 /// Its ground-truth disparity (PFM).
 pub const SAMPLE_DISPARITY: &[u8] = include_bytes!("../assets/sample/disp.pfm");
+
+/// A real rectified pair for the demo (no ground truth): the OAK-D `living_room` pair that the
+/// PyPI package stereodemo ships, 640×480 grey. The drone build leaves it out (binary size).
+#[cfg(feature = "onnx")]
+pub mod real {
+    /// The pair's name in stereodemo's data set.
+    pub const NAME: &str = "living_room";
+    /// Left view (PNG).
+    pub const LEFT: &[u8] = include_bytes!("../../tests/data/oakd/living_room_left.png");
+    /// Right view (PNG).
+    pub const RIGHT: &[u8] = include_bytes!("../../tests/data/oakd/living_room_right.png");
+    /// Its licence (MIT), written next to the demo's copies of the images.
+    pub const LICENSE: &str = include_str!("../../tests/data/oakd/LICENSE");
+    /// `fx · baseline` from the pair's calibration (451.03 px, 0.075 m): depth = this / disparity.
+    pub const FX_BASELINE_M: f32 = 451.034_45 * 0.075;
+}

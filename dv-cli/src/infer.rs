@@ -243,6 +243,7 @@ pub fn infer(a: InferArgs) -> Result<ExitCode> {
 #[derive(clap::Args, Debug)]
 #[command(after_help = "Examples:
   dv demo                      writes dv-demo/{left,right,disparity_color,ground_truth_color}.png
+                               and, for a real OAK-D pair, dv-demo/real_{left,right,disparity_color}.png
   dv demo --out /tmp/d --preset base")]
 pub struct DemoArgs {
     /// Folder for the sample's inputs and the colour disparity (created if missing)
@@ -250,6 +251,16 @@ pub struct DemoArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub model: ModelArgs,
+}
+
+/// An image compiled into the binary, as RGB.
+fn decode(bytes: &[u8]) -> Result<Rgb> {
+    let img = image::load_from_memory(bytes).context("built-in image")?.to_rgb8();
+    Ok(Rgb {
+        width: img.width() as usize,
+        height: img.height() as usize,
+        data: img.into_raw(),
+    })
 }
 
 pub fn demo(a: DemoArgs) -> Result<ExitCode> {
@@ -267,14 +278,6 @@ pub fn demo(a: DemoArgs) -> Result<ExitCode> {
     for p in &refs {
         out.check(p, &refs)?;
     }
-    let decode = |bytes: &[u8]| -> Result<Rgb> {
-        let img = image::load_from_memory(bytes).context("built-in sample")?.to_rgb8();
-        Ok(Rgb {
-            width: img.width() as usize,
-            height: img.height() as usize,
-            data: img.into_raw(),
-        })
-    };
     let (left, right) = (decode(embedded::SAMPLE_LEFT)?, decode(embedded::SAMPLE_RIGHT)?);
     let gt = io::parse_pfm(embedded::SAMPLE_DISPARITY).context("built-in sample")?;
     let (mut p, method) = a.model.prepare(false)?;
@@ -323,5 +326,71 @@ pub fn demo(a: DemoArgs) -> Result<ExitCode> {
             .collect::<Vec<_>>()
             .join(", ")
     );
+    #[cfg(feature = "onnx")]
+    real_pair(&a, &mut p, &method)?;
     Ok(ExitCode::SUCCESS)
+}
+
+/// The demo's second part: depth on a real camera pair (no ground truth), with its licence.
+#[cfg(feature = "onnx")]
+fn real_pair(a: &DemoArgs, p: &mut dv_tract::Pipeline, method: &run::Method) -> Result<()> {
+    use embedded::real;
+    let names = [
+        "real_left.png",
+        "real_right.png",
+        "real_disparity.pfm",
+        "real_disparity_color.png",
+        "real_LICENSE.txt",
+    ];
+    let paths: Vec<PathBuf> = names.iter().map(|n| a.out.join(n)).collect();
+    let refs: Vec<&Path> = paths.iter().map(PathBuf::as_path).collect();
+    let mut out = Outputs::new(&[]);
+    for p in &refs {
+        out.check(p, &refs)?;
+    }
+    let (left, right) = (decode(real::LEFT)?, decode(real::RIGHT)?);
+    let o = run::frame(p, &left, &right, method, a.model.seed)?;
+    let disp = Map::new(o.width, o.height, o.disparity);
+    let colors = ColorArgs {
+        color_range: Some(colormap::robust_range(&disp.data)),
+        no_legend: false,
+    };
+    out.stage(&paths[0], real::LEFT)?;
+    out.stage(&paths[1], real::RIGHT)?;
+    out.stage(&paths[2], &io::pfm_bytes(&disp))?;
+    out.stage(&paths[3], &colors.png(&disp)?.0)?;
+    out.stage(&paths[4], real::LICENSE.as_bytes())?;
+    out.commit()?;
+    // Depth from the pair's calibration, over pixels with a usable disparity (≥ 1 px).
+    let mut depth: Vec<f32> = disp
+        .data
+        .iter()
+        .filter(|d| **d >= 1.0)
+        .map(|d| real::FX_BASELINE_M / d)
+        .collect();
+    depth.sort_by(f32::total_cmp);
+    let at = |q: f64| {
+        depth
+            .get(((depth.len().max(1) - 1) as f64 * q) as usize)
+            .copied()
+            .unwrap_or(f32::NAN)
+    };
+    println!(
+        "real pair: OAK-D `{}` (stereodemo, MIT), {}x{}: median depth {:.2} m (5-95 %: {:.2}-{:.2} m); time {:.0} ms",
+        real::NAME,
+        o.width,
+        o.height,
+        at(0.5),
+        at(0.05),
+        at(0.95),
+        o.timings.total.as_secs_f64() * 1e3
+    );
+    println!(
+        "wrote {}",
+        refs.iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(())
 }

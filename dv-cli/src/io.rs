@@ -234,6 +234,16 @@ fn extension(path: &Path) -> Option<String> {
     path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase)
 }
 
+/// A temporary file in `dir`, named `.dv-*` (recognisable if a killed run leaves one), created
+/// with mode `0666` less the umask, as any tool's output is (not the `0600` of a private temp).
+fn staging_file(dir: &Path) -> std::io::Result<tempfile::NamedTempFile> {
+    let mut b = tempfile::Builder::new();
+    b.prefix(".dv-");
+    #[cfg(unix)]
+    b.permissions(std::os::unix::fs::PermissionsExt::from_mode(0o666));
+    b.tempfile_in(dir)
+}
+
 /// Outputs of one command, checked before any work and written atomically at the end.
 #[derive(Debug, Default)]
 pub struct Outputs {
@@ -273,14 +283,13 @@ impl Outputs {
             bail!("{}: folder {} does not exist", path.display(), dir.display());
         }
         // Probe writability now rather than after a long run.
-        tempfile::NamedTempFile::new_in(dir).with_context(|| format!("{}: folder is not writable", path.display()))?;
+        staging_file(dir).with_context(|| format!("{}: folder is not writable", path.display()))?;
         Ok(())
     }
 
     /// Stages `bytes` for `path` in a temporary file next to it.
     pub fn stage(&mut self, path: &Path, bytes: &[u8]) -> Result<()> {
-        let mut tmp = tempfile::NamedTempFile::new_in(parent(path))
-            .with_context(|| format!("cannot write next to {}", path.display()))?;
+        let mut tmp = staging_file(parent(path)).with_context(|| format!("cannot write next to {}", path.display()))?;
         tmp.write_all(bytes)
             .and_then(|_| tmp.flush())
             .with_context(|| format!("cannot write {}", path.display()))?;

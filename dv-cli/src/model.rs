@@ -167,8 +167,12 @@ fn convert(input: &Path, output: &Path, sizes: &[(usize, usize)]) -> Result<()> 
             .parent()
             .filter(|p| !p.as_os_str().is_empty())
             .unwrap_or(Path::new("."));
-        let tmp = tempfile::Builder::new()
-            .prefix(".dv-convert")
+        let mut builder = tempfile::Builder::new();
+        builder.prefix(".dv-convert");
+        // A folder like `mkdir` makes: 0777 less the umask, not a private temp's 0700.
+        #[cfg(unix)]
+        builder.permissions(std::os::unix::fs::PermissionsExt::from_mode(0o777));
+        let tmp = builder
             .tempdir_in(parent)
             .with_context(|| format!("cannot write in {}", parent.display()))?;
         for (n, data) in nnef.files() {

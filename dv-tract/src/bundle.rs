@@ -178,6 +178,23 @@ fn manifest_error(text: &str, e: &toml::de::Error) -> Error {
     Error::Manifest(format!("line {line} (`{src}`): {}", e.message()))
 }
 
+/// A parser's message as one short printable line: it may quote the bytes it choked on.
+fn printable(e: &dyn std::fmt::Display) -> String {
+    let text: String = e
+        .to_string()
+        .chars()
+        .map(|c| {
+            if c.is_control() || c == char::REPLACEMENT_CHARACTER {
+                '?'
+            } else {
+                c
+            }
+        })
+        .take(160)
+        .collect();
+    text
+}
+
 impl Bundle {
     /// Loads a bundle folder, or a `.tar` / `.tar.gz` / `.tgz` archive of one.
     pub fn load(path: impl AsRef<Path>) -> Result<Bundle> {
@@ -229,19 +246,27 @@ impl Bundle {
         } else {
             bytes
         };
+        // Every tar header the tar crate (and GNU / POSIX tar) writes carries this magic; without
+        // it the bytes are no archive at all, and the parser's errors would quote them.
+        if data.get(257..262) != Some(b"ustar".as_slice()) {
+            return Err(Error::Archive(
+                "not a bundle: neither a folder nor a .tar / .tar.gz archive of one (a bundle holds model.toml and its graphs)"
+                    .into(),
+            ));
+        }
         let mut files = BTreeMap::new();
         let mut ar = tar::Archive::new(data);
         let entries = ar
             .entries()
-            .map_err(|e| Error::Archive(format!("not a tar archive: {e}")))?;
+            .map_err(|e| Error::Archive(format!("not a tar archive: {}", printable(&e))))?;
         for entry in entries {
-            let mut entry = entry.map_err(|e| Error::Archive(format!("corrupt tar entry: {e}")))?;
+            let mut entry = entry.map_err(|e| Error::Archive(format!("corrupt tar entry: {}", printable(&e))))?;
             if !entry.header().entry_type().is_file() {
                 continue;
             }
             let path = entry
                 .path()
-                .map_err(|e| Error::Archive(format!("bad entry name: {e}")))?;
+                .map_err(|e| Error::Archive(format!("bad entry name: {}", printable(&e))))?;
             // Bundles are flat; an archive of the folder puts files under one directory.
             let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
                 continue;
@@ -252,7 +277,7 @@ impl Bundle {
             let mut data = Vec::new();
             entry
                 .read_to_end(&mut data)
-                .map_err(|e| Error::Archive(format!("cannot read `{name}`: {e}")))?;
+                .map_err(|e| Error::Archive(format!("cannot read `{name}`: {}", printable(&e))))?;
             files.insert(name, data);
         }
         if files.is_empty() {

@@ -98,6 +98,21 @@ fn demo_writes_pictures_and_scores_the_sample() {
     );
     let color = image::open(out.join("disparity_color.png")).unwrap();
     assert_eq!((color.width() as usize, color.height() as usize), (w, h + 20));
+    // The real OAK-D pair: its depth, its picture, and its licence beside the images.
+    let (rw, rh, rd) = read_pfm(&out.join("real_disparity.pfm"));
+    assert_eq!((rw, rh), (640, 480));
+    assert!(rd.iter().all(|v| v.is_finite() && *v >= 0.0));
+    let licence = std::fs::read_to_string(out.join("real_LICENSE.txt")).unwrap();
+    assert!(licence.contains("MIT License"), "{licence}");
+    assert!(out.join("real_disparity_color.png").is_file() && out.join("real_left.png").is_file());
+    let median: f64 = text
+        .split("median depth ")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no median depth in:\n{text}"));
+    // An indoor room seen by a 7.5 cm-baseline camera: metres, not millimetres or kilometres.
+    assert!((0.3..15.0).contains(&median), "median depth {median} m");
 }
 
 #[test]
@@ -143,6 +158,21 @@ fn infer_pfm_equals_dv_tract_bit_for_bit_and_png_is_kitti() {
         .map(|(p, v)| (p.0[0] as f32 / 256.0 - v).abs())
         .fold(0.0f32, f32::max);
     assert!(max_err <= 0.5 / 256.0 + 1e-6, "KITTI PNG off by {max_err}");
+    // Outputs follow the umask like any tool's (0666 less the umask), not a temp file's 0600.
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let status = std::fs::read_to_string("/proc/self/status").unwrap();
+        let umask = status
+            .lines()
+            .find_map(|l| l.strip_prefix("Umask:"))
+            .map(|v| u32::from_str_radix(v.trim(), 8).unwrap())
+            .expect("Umask in /proc/self/status");
+        for f in [&pfm, &png, &color, &unc] {
+            let mode = std::fs::metadata(f).unwrap().permissions().mode() & 0o777;
+            assert_eq!(mode, 0o666 & !umask, "{} has mode {mode:o}", f.display());
+        }
+    }
     let (_, _, u) = read_pfm(&unc);
     assert!(u.iter().all(|v| v.is_finite() && *v >= 0.0));
     assert!(u.iter().any(|v| *v > 0.0));
@@ -492,6 +522,10 @@ fn bad(args: &[&str], out: &Path, expect: &str) {
         err.to_lowercase().contains(&expect.to_lowercase()),
         "dv {args:?}: expected `{expect}` in:\n{err}"
     );
+    assert!(
+        err.chars().all(|c| c == '\n' || !c.is_control()) && !err.contains(char::REPLACEMENT_CHARACTER),
+        "dv {args:?}: the error is not printable text:\n{err:?}"
+    );
     let first = err.lines().next().unwrap_or("");
     assert!(
         first.starts_with("dv: error:") || first.starts_with("error:"),
@@ -508,6 +542,14 @@ fn bad_input_fails_cleanly() {
     let out = p("out.pfm");
     let o = s(&out);
     std::fs::write(p("garbage.png"), b"\x89PNG\r\n\x1a\nthis is not a png").unwrap();
+    // Random bytes as a model (a fixed PCG-like sequence: reproducible, and full of control bytes).
+    let noise: Vec<u8> = (0u32..4096)
+        .map(|i| (i.wrapping_mul(2_654_435_761).rotate_left(13) >> 7) as u8)
+        .collect();
+    std::fs::write(p("random.bin"), &noise).unwrap();
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+    std::io::Write::write_all(&mut gz, &noise).unwrap();
+    std::fs::write(p("random.tgz"), gz.finish().unwrap()).unwrap();
     let png = std::fs::read(&l).unwrap();
     std::fs::write(p("truncated.png"), &png[..png.len() / 3]).unwrap();
     image::open(&l)
@@ -538,6 +580,7 @@ fn bad_input_fails_cleanly() {
         owned("tiny.png"),
     );
     let (badmodel, tampered, cjpg, txt) = (owned("badmodel"), owned("tampered"), owned("c.jpg"), owned("out.txt"));
+    let (random, random_tgz) = (owned("random.bin"), owned("random.tgz"));
     let (dir, gts, syn) = (s(t.path()), s(&g), synthetic());
     let syn = s(&syn);
     let cases: Vec<(Vec<&str>, &str)> = vec![
@@ -567,6 +610,8 @@ fn bad_input_fails_cleanly() {
             "checksum mismatch",
         ),
         (vec!["infer", ls, rs, "-o", o, "--model", gts], "archive"),
+        (vec!["infer", ls, rs, "-o", o, "--model", &random], "not a bundle"),
+        (vec!["infer", ls, rs, "-o", o, "--model", &random_tgz], "not a bundle"),
         (
             vec!["infer", ls, rs, "-o", o, "--save-steps", dir, "--probe", "5000,1"],
             "outside the",
