@@ -1,5 +1,5 @@
 //! The aggregators' 3×3×3 convolutions (zero padding 1, stride 1 or 2, optional ReLU) of a
-//! volume — the cost volume, the filtered volume `V ⊙ W` (Eq. 7), or a layer's f32 output.
+//! volume — the cost volume, the filtered volume `V ⊙ W` (Eq. 9), or a layer's f32 output.
 //!
 //! Why they live here rather than in the graph: the first, strided one is the aggregators'
 //! only full-resolution 3-D convolution, and in tract it needs the whole volume as an f32

@@ -1,4 +1,4 @@
-//! The diffusion filter (paper Eq. 7, in the released code's clamped form; DESIGN §1.3).
+//! The diffusion filter (paper Eq. 9, in the released code's clamped form; DESIGN §1.3).
 //!
 //! `W = (clamp(x_t + b(t), −1, 1) + 1)/2` with a per-bin bias `b(t) ∈ R^L` from the time MLP,
 //! broadcast over the `h×w` cells; `W` broadcasts over the `C` channels of `V`.

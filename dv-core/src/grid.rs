@@ -68,7 +68,7 @@ impl Grid {
 
 /// Which full-resolution pixels a map holds.
 ///
-/// The ×4 reduction of a disparity map (two-hot, paper Eq. 5) and renewal's reliability test
+/// The ×4 reduction of a disparity map (two-hot, paper Eq. 7) and renewal's reliability test
 /// (§3.3) read only the 2×2 centre block of each 4×4 cell — bilinear `align_corners=False`
 /// reduces ×4 that way — so a step whose full-resolution map feeds nothing else (integration
 /// weight 0, not the last, nobody observing) is regressed at those pixels alone: a quarter

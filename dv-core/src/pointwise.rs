@@ -1,5 +1,5 @@
 //! A 1×1×1 convolution of the cost volume (a channel mix at every voxel), optionally of the
-//! filtered volume `V ⊙ W` (Eq. 7): the first layer of an aggregator's skip connection.
+//! filtered volume `V ⊙ W` (Eq. 9): the first layer of an aggregator's skip connection.
 //!
 //! Why it lives here rather than in the graph: tract runs a 1×1 convolution as a matrix
 //! product whose input it first copies into its packed panel layout — for the reference

@@ -1,4 +1,4 @@
-//! Two-hot discretisation of a disparity map (paper Eq. 5; DESIGN §1.2).
+//! Two-hot discretisation of a disparity map (paper Eq. 7; DESIGN §1.2).
 //!
 //! The released code reduces the full-resolution disparity ×4 with PyTorch's
 //! `interpolate(bilinear, align_corners=False)`: for an exact factor 4 that is the mean of the

@@ -1,6 +1,6 @@
 //! The aggregator's top, fused: the last ×2 upsampling's eight parity phases interleaved to
 //! full resolution, plus the skip connection (a 1×1×1 convolution of the volume or of
-//! `V ⊙ W`, Eq. 7, then ReLU), ReLU, and the head — `head(relu(up(P) + relu(skip(V))))` —
+//! `V ⊙ W`, Eq. 9, then ReLU), ReLU, and the head — `head(relu(up(P) + relu(skip(V))))` —
 //! without building its input: a ring of three full-resolution levels is all it keeps.
 //!
 //! Why it lives here rather than in the graph: tract interleaves the phases with three

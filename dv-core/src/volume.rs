@@ -404,7 +404,7 @@ impl<'a> VolumeView<'a> {
     }
 
     /// Channel `c`'s `dst.len()` values from cell `at` (`l·h·w + y·w + x`) widened to f32,
-    /// times `filter`'s values at the same cells when given (the product `V ⊙ W`, Eq. 7, in
+    /// times `filter`'s values at the same cells when given (the product `V ⊙ W`, Eq. 9, in
     /// f32 as a graph computes it). For the kernels: bounds are the slices' own.
     #[inline(always)]
     pub(crate) fn row_f32(&self, c: usize, at: usize, filter: Option<&[f32]>, dst: &mut [f32]) {
