@@ -57,6 +57,17 @@ class Model:
         d, _, _ = sampler.sample(vol, self.base, self.dv, self.bias, cfg, noise or sampler.Noise(seed))
         return d[:h, :w].numpy()
 
+    @torch.no_grad()
+    def run_with_uncertainty(self, left: np.ndarray, right: np.ndarray, method: str, seed: int = 0):
+        """(disparity, uncertainty) [H,W] of one pair: the base's or the last step's ``u``."""
+        h, w = left.shape[:2]
+        vol = self.volume(self.pad(left), self.pad(right))
+        if method == "base":
+            d, u = net.regress(self.base(vol))
+            return d[0, :h, :w].numpy(), u[0, :h, :w].numpy()
+        d, u, _ = sampler.sample(vol, self.base, self.dv, self.bias, sampler.config(method), sampler.Noise(seed))
+        return d[:h, :w].numpy(), u[:h, :w].numpy()
+
 
 def pad_like_runtime(x: torch.Tensor, multiple: int) -> torch.Tensor:
     """[B,C,H,W] edge padding at bottom/right (used by tests of the export)."""

@@ -56,6 +56,16 @@ class Batches:
         self.h, self.w, self.batch, self.pool = height, width, batch, pool
         self.cache: dict[int, synth.Scene] = {}
 
+    def prerender(self, workers: int) -> None:
+        """Renders the whole pool up front in ``workers`` processes (a GPU outruns one renderer)."""
+        import multiprocessing as mp
+
+        todo = [i for i in range(self.pool) if i not in self.cache]
+        with mp.get_context("spawn").Pool(workers) as pool:
+            args = [(self.lo + i, self.h, self.w) for i in todo]
+            for i, sc in zip(todo, pool.starmap(synth.render, args, chunksize=16)):
+                self.cache[i] = sc
+
     def scene(self, i: int) -> synth.Scene:
         i %= self.pool
         if i not in self.cache:
@@ -131,6 +141,7 @@ def main() -> None:
     p.add_argument("--val-every", type=int, default=250, help="log a validation row every N iterations (0: never)")
     p.add_argument("--val-count", type=int, default=16, help="validation scenes per row")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--workers", type=int, default=1, help="processes that render the scene pool up front (1: render lazily)")
     p.add_argument("--device", default="cpu")
     a = p.parse_args()
 
@@ -174,6 +185,8 @@ def main() -> None:
         print(f"resumed {ckpt_path} at iteration {start_it}")
 
     data = Batches("train", a.height, a.width, a.batch, a.pool)
+    if a.workers > 1:
+        data.prerender(a.workers)
     ab = net.cosine_alphas_cumprod()
     log = open(os.path.join(a.out, f"{a.stage}.log"), "a")
     t0 = time.time()
