@@ -33,7 +33,8 @@ pub fn auto_range(values: &[f32]) -> (f32, f32) {
 }
 
 /// `(0, the 99th percentile)` of the finite values: a range a few stray pixels cannot flatten
-/// (real pairs without ground truth have some).
+/// (real pairs without ground truth have some). Only the full build's demo has such a pair.
+#[cfg(any(feature = "onnx", test))]
 pub fn robust_range(values: &[f32]) -> (f32, f32) {
     let mut v: Vec<f32> = values.iter().copied().filter(|v| v.is_finite()).collect();
     if v.is_empty() {
