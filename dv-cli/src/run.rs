@@ -45,22 +45,35 @@ pub struct ModelArgs {
     /// faster, but resident (dv-cli/README.md, "Allocator"; 1024 makes a 640x480 frame ~20 %
     /// faster for ~190 MB more RSS); 0 = off; `auto`: as many as keep each frame's estimated
     /// peak under 150 MB (none at 640x480 or with int8 graphs, ~70 MB at 320x240)
-    #[arg(long, default_value = "auto", value_name = "MB|auto", value_parser = parse_retain)]
+    #[arg(long, default_value = "auto", value_name = "MB|auto", value_parser = parse_retain,
+          help_heading = "Expert options (memory and graph layout; the defaults just work)", hide_short_help = true)]
     pub retain: Retain,
     /// Run every aggregator layer in tract: otherwise their convolutions of the volume (1x1x1
     /// and stride-2 3x3x3) and their top (upsampling interleave, skip, head) run in dv-core
     /// (faster, less memory; for comparisons)
-    #[arg(long)]
+    #[arg(
+        long,
+        help_heading = "Expert options (memory and graph layout; the defaults just work)",
+        hide_short_help = true
+    )]
     pub layers_in_graph: bool,
     /// Leave the C allocator's policy alone (glibc keeps freed memory resident): peak RSS ~36 MB
-    /// higher at 640x480, frames within the noise (dv-tract/README.md, "Session 8")
-    #[arg(long)]
+    /// higher at 640x480, frames as fast
+    #[arg(
+        long,
+        help_heading = "Expert options (memory and graph layout; the defaults just work)",
+        hide_short_help = true
+    )]
     pub keep_heap: bool,
     /// Back large tensors with 4 kB pages only: by default fresh blocks of 2 MB and more ask
     /// the kernel for transparent huge pages (Linux THP in `madvise` or `always` mode), which
     /// saves most of a frame's page faults (dv-cli/README.md, "Allocator"; off anyway with
     /// --keep-heap and in the static x86_64 build)
-    #[arg(long)]
+    #[arg(
+        long,
+        help_heading = "Expert options (memory and graph layout; the defaults just work)",
+        hide_short_help = true
+    )]
     pub small_pages: bool,
     /// Fail unless the model covers disparities up to this many pixels
     #[arg(long, value_name = "PX")]
