@@ -42,6 +42,19 @@ def evaluate(model: Model, methods: list[str], split: str, count: int, height: i
     return {m: acc[m].mean() | {"seconds": secs[m] / count} for m in acc}
 
 
+def renewal_stats(model: Model, presets: list[str], split: str, count: int, height: int, width: int) -> dict:
+    """{preset: mean share of cells reset by each renewal, per step} over ``count`` scenes: why
+    a preset's renewal helps or hurts (a share near 1 re-noises almost the whole state)."""
+    shares: dict = {p: [] for p in presets}
+    for i, s in enumerate(synth.scenes(split, count, height, width)):
+        vol = model.volume(model.pad(s.left), model.pad(s.right))
+        for p in presets:
+            renewed: list = []
+            sampler.sample(vol, model.base, model.dv, model.bias, sampler.config(p), sampler.Noise(i), renewed)
+            shares[p].append(renewed)
+    return {p: [float(sum(r[k] for r in rows) / len(rows)) for k in range(len(rows[0]))] for p, rows in shares.items() if rows and rows[0]}
+
+
 def table(res: dict) -> str:
     """Markdown table of :func:`evaluate`'s result."""
     rows = ["| method | EPE | bad-1 % | bad-2 % | bad-3 % | D1 % | s/frame |", "|---|---|---|---|---|---|---|"]
@@ -62,9 +75,15 @@ def main() -> None:
     p.add_argument("--choose-preset", action="store_true", help="evaluate every preset; print the best by EPE")
     p.add_argument("--json")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--renewal-stats", action="store_true", help="print the share of cells each renewal resets, per preset and step")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     model = Model(a.ckpt)
+    if a.renewal_stats:
+        presets = [m for m in a.methods.split(",") if m in sampler.PRESETS and sampler.PRESETS[m].renewal]
+        for preset, per_step in renewal_stats(model, presets, a.split, a.count, a.height, a.width).items():
+            print(f"{preset}: cells renewed per step " + ", ".join(f"{100 * v:.1f} %" for v in per_step))
+        return
     methods = list(sampler.PRESETS) if a.choose_preset else a.methods.split(",")
     res = evaluate(model, methods, a.split, a.count, a.height, a.width, not a.no_sgbm)
     print(f"checkpoint {a.ckpt} ({model.iters} iterations), {a.split} split, {a.count} scenes {a.width}x{a.height}")

@@ -82,9 +82,10 @@ def reliable_update(reliable: torch.Tensor, d: torch.Tensor, d_base: torch.Tenso
 
 
 @torch.no_grad()
-def sample(volume: torch.Tensor, base_agg, dv_agg, bias_table: torch.Tensor, cfg: Config, noise: Noise):
+def sample(volume: torch.Tensor, base_agg, dv_agg, bias_table: torch.Tensor, cfg: Config, noise: Noise, renewed: list | None = None):
     """One frame. volume [1,C,L,h,w]; bias_table [T,L]. Returns (disparity, uncertainty, steps)
-    where ``steps`` lists each step's full-res disparity."""
+    where ``steps`` lists each step's full-res disparity. With a list ``renewed``, appends the
+    share of cells each renewal resets (those not yet reliable)."""
     ab = net.cosine_alphas_cumprod()
     _, _, levels, h, w = volume.shape
     shape = (levels, h, w)
@@ -131,5 +132,7 @@ def sample(volume: torch.Tensor, base_agg, dv_agg, bias_table: torch.Tensor, cfg
         else:
             chain = sa * chain + sb * noise.gaussian(shape)
             value = chain
+        if renewed is not None:
+            renewed.append(float((~reliable).float().mean()))
         x = torch.where(reliable, x, value)
     return out[0], u[0], steps
