@@ -52,7 +52,7 @@ METHODS = [
     *[(f"{s} steps", ["--preset", "acvnet-sceneflow", "--steps", str(s)]) for s in (1, 2, 4, 5, 10)],
     ("acvnet-sceneflow without renewal", ["--preset", "acvnet-sceneflow", "--no-renewal"]),
     ("acvnet-sceneflow without integration", ["--preset", "acvnet-sceneflow", "--no-integration"]),
-    # Session 20's bundle default: the same three steps, integrated with the base.
+    # The same three steps, integrated with the base (an earlier default of the bundle).
     ("3 steps without renewal", ["--preset", "acvnet-sceneflow", "--steps", "3", "--no-renewal"]),
 ]
 STEP_METHODS = ["1 steps", "2 steps", "4 steps", "5 steps", "10 steps"]

@@ -5,7 +5,7 @@ calibrated on validation scenes.
 By default only the two aggregators are quantised (~90 % of a default frame's multiply-adds);
 the encoder stays f32 and ``dv-tract`` runs its f32 graph in int8 mode. As int8, the retrained
 encoder alone moved the base network's disparity by 1.30 px mean on four held-out val scenes
-at 320×128 (onnxruntime), 0.75 px with its image convs in float (session 20), where both
+at 320×128 (onnxruntime), 0.75 px with its image convs in float, where both
 aggregators together cost 0.33 px (`bench/precision.py --preset base`). ``--graphs`` chooses.
 
 Kept in float inside a quantised graph: a convolution with one output channel that makes a

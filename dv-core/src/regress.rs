@@ -20,16 +20,12 @@
 //! interpolation `U` once per output row; eight consecutive cells' pixels of one column phase then run as the eight
 //! lanes of one vector, every value a plain lane-wise sequence of operations (SSE2 on any
 //! x86-64, NEON on aarch64; with `std` on x86-64 an AVX-512F or AVX2 copy is chosen at run
-//! time, bit-identical). criterion `regress` at 640×480 (`cargo bench -p dv-core --features
-//! std --bench kernels -- regress`): 228 ms for one `exp` per term, 99 ms for a geometric run
-//! of two `exp`s per segment, 86 ms with AVX2, 61 ms with the segment peaks in one loop and
-//! every loop over whole vectors, 51 ms with one `exp` per level and the uncertainty's whole
-//! segments as `d·Σ mass − Σ first`, 45–52 ms with the bound taken per cell (36 ms without
-//! the uncertainty); session 23: 39 ms with the per-cell exponentials and the segments'
-//! sums in closed form, 27 ms with pixels as lanes (20 ms without the uncertainty), 25 ms
-//! with the strip's exponentials as one run and f64 moments (no f32 underflow: trained costs
-//! have levels far below the rest), 19.5 ms with the uncertainty from running sums (16 ms
-//! without it; `regress_centres` 7.1 ms).
+//! time, bit-identical). Each of these choices was kept because criterion's `regress` at
+//! 640×480 got faster with it (`cargo bench -p dv-core --features std --bench kernels --
+//! regress`, ~19.5 ms against 228 ms for one `exp` per term): per-cell exponentials and the
+//! segments' sums in closed form, pixels as lanes, the strip's exponentials as one run, f64
+//! moments (no f32 underflow: trained costs have levels far below the rest), and the
+//! uncertainty from running sums.
 
 use crate::error::{check_len, Error};
 use crate::grid::{Grid, Pixels, DOWNSAMPLE};

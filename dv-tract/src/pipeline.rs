@@ -54,22 +54,19 @@ pub struct Options {
     /// and more straight from the OS ([`crate::alloc::map_large_blocks`], process-wide) and
     /// each graph run starts by handing free heap pages back ([`crate::alloc::trim_heap`]).
     /// glibc otherwise keeps earlier runs' freed tensors resident and the next run's peak
-    /// stacks on them (640×480, 1 thread: 127 instead of 163 MB, frames within a few %;
-    /// dv-tract/README.md, session 8). No effect where the C library has neither call (musl:
-    /// the static builds).
+    /// stacks on them (640×480, 1 thread: 127 instead of 163 MB, frames within a few %). No
+    /// effect where the C library has neither call (musl: the static builds).
     pub lean_heap: bool,
 }
 
 /// The C heap's mmap threshold under [`Options::lean_heap`]: fixed, so glibc stops raising
 /// it (and its trim threshold with it) after large frees, and low, so tract's per-run tensors
 /// of a few MB (at 640×480 its 8.4 MB `Pad` outputs) are mapped and unmapped whole instead
-/// of fragmenting the heap. Session 13 (Zen 3, 640×480, peak RSS on one / two threads): 32
-/// MB 147–167 / 161–166 MB, 10–16 MB 148–167 / 162–163 MB, 8 and 4 MB 122 / 123 MB with
-/// frames within the run-to-run noise (`dv-tract/README.md`). Session 16 lowered it to 2 MB
-/// so that the encoder's 2–4 MB tensors are mapped on their own and get huge pages
-/// (`alloc::HUGE_BLOCK`): peak RSS 132.5–134.4 / 138.9–139.1 MB, against 138.9–139.4 /
-/// 145.0–147.1 MB with 4 MB (and those blocks in small pages), and the encoder 33 against
-/// 42 ms on one thread (dv-cli/README.md, "Allocator").
+/// of fragmenting the heap (640×480, peak RSS on one / two threads: 32 MB gave 147–167 /
+/// 161–166 MB, 4 MB 122 / 123 MB, frames alike). 2 MB rather than 4 so that the encoder's
+/// 2–4 MB tensors are mapped on their own and get huge pages (`alloc::HUGE_BLOCK`): the
+/// encoder 33 against 42 ms on one thread, peak RSS 6 MB lower (dv-cli/README.md,
+/// "Allocator").
 const LEAN_HEAP_MMAP_BYTES: usize = 2 << 20;
 
 // Blocks marked for huge pages must be mapped on their own (`alloc::HUGE_BLOCK`).
@@ -964,7 +961,7 @@ impl Pipeline {
     /// page faults (~17 % faster at 320×240), a 640×480 one (no room under 150 MB) runs lean.
     /// Always 0 with [`Precision::Int8`]: the estimate is for float graphs, and tract runs the
     /// int8 graphs' quantize-dequantize pairs in float with several times their memory
-    /// (a 320×240 frame peaks at ~83 MB lean, ~150 MB with its int8 head before session 18).
+    /// (a 320×240 frame peaks at ~83 MB lean).
     pub fn retain_budget(&self, width: usize, height: usize, peak: usize) -> usize {
         if self.options.precision == Precision::Int8 {
             return 0;

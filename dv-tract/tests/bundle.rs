@@ -308,7 +308,7 @@ fn default_renewal_integration_and_steps_shape_the_default_config() {
         })
     };
     let acv = Preset::AcvnetSceneflow;
-    // Neither key (bundles before session 20): the preset as the paper gives it.
+    // Neither key (older bundles): the preset as the paper gives it.
     let on = Bundle::from_files(set("igev-kitti15", "")).unwrap();
     assert!(on.manifest().default_renewal && on.manifest().default_integration);
     assert_eq!(on.default_config(), Preset::IgevKitti15.config());
