@@ -30,7 +30,7 @@ pub fn bundle() -> dv_tract::Result<Bundle> {
     Bundle::from_files(files)
 }
 
-/// The demo pair: a scene of the synthetic test split (seed 2 000 000, 320×128).
+/// The demo pair: a synthetic scene, 320×128 (test seed 2 000 000 of generator version 1).
 pub const SAMPLE_LEFT: &[u8] = include_bytes!("../assets/sample/left.png");
 /// Its right view.
 pub const SAMPLE_RIGHT: &[u8] = include_bytes!("../assets/sample/right.png");

@@ -1840,7 +1840,12 @@ mod tests {
     #[test]
     fn graphs_keep_tract_off_amx_int8() {
         use tract_linalg::isa::{native, Isa};
+        use tract_nnef::tract_core::knobs::set_config_global;
         planned("bundle", true);
+        // The knob is installed on every x86-64 CPU, AMX or not: a config that asks for the
+        // AMX kernel now conflicts with it, and the same value is accepted again.
+        assert!(set_config_global("TRACT_CPU_ISA", "+amx-int8").is_err());
+        assert!(set_config_global("TRACT_CPU_ISA", "-amx-int8").is_ok());
         assert!(!native().has(Isa::X86_64AmxInt8), "{:?}", native());
     }
 

@@ -184,9 +184,32 @@ fn control_huge_kb() -> u64 {
     during.saturating_sub(before)
 }
 
-/// With huge pages on, fresh large blocks (zeroed or not) hold their data like any other,
-/// and whenever the kernel grants huge pages to a plain marked map (the control), it grants
-/// them to these blocks too.
+/// Whether the mapping holding `addr` is advised `MADV_HUGEPAGE` (`hg` in its `VmFlags`,
+/// `/proc/self/smaps`): what the allocator asked, whether or not the kernel grants pages now.
+#[cfg(target_os = "linux")]
+fn advised_huge(addr: usize) -> Option<bool> {
+    let smaps = std::fs::read_to_string("/proc/self/smaps").ok()?;
+    let mut inside = false;
+    for line in smaps.lines() {
+        let head = line.split_whitespace().next().unwrap_or("");
+        if let Some((a, b)) = head.split_once('-') {
+            if let (Ok(a), Ok(b)) = (usize::from_str_radix(a, 16), usize::from_str_radix(b, 16)) {
+                inside = (a..b).contains(&addr);
+                continue;
+            }
+        }
+        if inside {
+            if let Some(flags) = line.strip_prefix("VmFlags:") {
+                return Some(flags.split_whitespace().any(|f| f == "hg"));
+            }
+        }
+    }
+    None
+}
+
+/// With huge pages on, fresh large blocks (zeroed or not) hold their data like any other and
+/// are advised `MADV_HUGEPAGE`; whenever the kernel grants huge pages to a plain marked map
+/// (the control), it grants them to these blocks too.
 #[test]
 fn huge_pages_back_fresh_large_blocks() {
     let _s = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
@@ -210,6 +233,12 @@ fn huge_pages_back_fresh_large_blocks() {
     }
     let ours = anon_huge_kb().unwrap_or(0).saturating_sub(before);
     assert!(v.iter().enumerate().all(|(i, &x)| x == i as u32));
+    #[cfg(target_os = "linux")]
+    for (name, addr) in [("zeroed", zeroed.as_ptr() as usize), ("written", v.as_ptr() as usize)] {
+        // A whole 2 MB page inside the block: the part the allocator marks.
+        let inner = addr.next_multiple_of(2 << 20) + (2 << 20);
+        assert_eq!(advised_huge(inner), Some(true), "the {name} block is not advised MADV_HUGEPAGE");
+    }
     GLOBAL.set_huge_pages(false);
     drop((zeroed, v));
     if control >= 2048 {
