@@ -3,6 +3,7 @@
 use crate::colormap;
 use crate::embedded;
 use crate::io::{self, Map, Outputs, Rgb};
+use crate::metric::{self, CalibArgs};
 use crate::run::{self, ModelArgs};
 use anyhow::{bail, Context, Result};
 use dv_tract::dv_core::metrics::evaluate;
@@ -48,6 +49,8 @@ impl ColorArgs {
   dv infer left.png right.png -o disp.png --color disp_color.png --color-range 0:192
   dv infer l.jpg r.jpg -o d.pfm --preset base --threads 2
   dv infer l.png r.png -o d.pfm --uncertainty u.pfm --model my-bundle.tgz --seed 7
+  dv infer l.png r.png -o d.pfm --calib rig.json --depth depth.png --points cloud.ply
+  dv infer l.png r.png -o d.pfm --calib stereo.yml --baseline-scale 0.001 --depth z.pfm
 
 The output format follows the extension: .pfm (float, little-endian) or .png (KITTI 16-bit,
 value = disparity x 256, 0 = unknown). Inputs: PNG, JPEG, PPM or PGM (grayscale is replicated).")]
@@ -75,6 +78,8 @@ pub struct InferArgs {
     pub probe: Option<(usize, usize)>,
     #[command(flatten)]
     pub colors: ColorArgs,
+    #[command(flatten)]
+    pub metric: CalibArgs,
     #[command(flatten)]
     pub model: ModelArgs,
 }
@@ -175,6 +180,7 @@ pub fn infer(a: InferArgs) -> Result<ExitCode> {
             right.height
         );
     }
+    let calib = a.metric.resolve(left.width, left.height)?;
     let mut out = Outputs::new(&[&a.left, &a.right]);
     let bundle = a.model.bundle()?;
     let method = a.model.method(&bundle)?;
@@ -200,6 +206,8 @@ pub fn infer(a: InferArgs) -> Result<ExitCode> {
     let mut all: Vec<&Path> = vec![&a.output];
     all.extend(a.color.as_deref());
     all.extend(a.uncertainty.as_deref());
+    all.extend(a.metric.depth.as_deref());
+    all.extend(a.metric.points.as_deref());
     all.extend(step_paths.iter().map(PathBuf::as_path));
     for p in &all {
         out.check(p, &all)?;
@@ -219,13 +227,34 @@ pub fn infer(a: InferArgs) -> Result<ExitCode> {
     let disp = Map::new(o.width, o.height, o.disparity);
     out.stage(&a.output, &io::disparity_bytes(&a.output, &disp)?)?;
     if let Some(u) = &a.uncertainty {
-        let m = Map::new(o.width, o.height, o.uncertainty);
+        let m = Map::new(o.width, o.height, o.uncertainty.clone());
         out.stage(u, &io::disparity_bytes(u, &m)?)?;
     }
     if let Some(c) = &a.color {
         let (png, (lo, hi)) = a.colors.png(&disp)?;
         out.stage(c, &png)?;
         eprintln!("colour range {lo:.1} to {hi:.1} px");
+    }
+    if let Some(c) = calib {
+        let z = metric::depth(&c, &disp.data, &o.uncertainty, a.metric.max_uncertainty);
+        if let Some(p) = &a.metric.depth {
+            let bytes = if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("pfm")) {
+                io::pfm_bytes(&Map::new(o.width, o.height, z.clone()))
+            } else {
+                io::gray16_png_bytes(o.width, o.height, metric::millimetres(&z))?
+            };
+            out.stage(p, &bytes)?;
+        }
+        if let Some(p) = &a.metric.points {
+            out.stage(p, &metric::ply(&c, &z, &left.data, o.width))?;
+        }
+        let known = z.iter().filter(|&&v| v > 0.0).count();
+        eprintln!(
+            "depth known at {:.1} % of the pixels (fx {:.1} px, baseline {:.4} m)",
+            100.0 * known as f64 / z.len().max(1) as f64,
+            c.fx,
+            c.baseline
+        );
     }
     out.commit()?;
     eprintln!(

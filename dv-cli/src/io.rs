@@ -202,6 +202,13 @@ pub fn kitti_png_bytes(m: &Map) -> Result<Vec<u8>> {
     png_bytes(img)
 }
 
+/// 16-bit grey PNG bytes.
+pub fn gray16_png_bytes(width: usize, height: usize, px: Vec<u16>) -> Result<Vec<u8>> {
+    let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(width as u32, height as u32, px)
+        .ok_or_else(|| anyhow!("map size mismatch"))?;
+    png_bytes(img)
+}
+
 /// RGB8 PNG bytes.
 pub fn rgb_png_bytes(width: usize, height: usize, rgb: Vec<u8>) -> Result<Vec<u8>> {
     let img =

@@ -7,6 +7,7 @@ mod embedded;
 mod eval;
 mod infer;
 mod io;
+mod metric;
 mod model;
 mod run;
 
@@ -69,7 +70,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Disparity for one rectified pair.
-    Infer(infer::InferArgs),
+    Infer(Box<infer::InferArgs>),
     /// Run the built-in model on the built-in synthetic sample and score it.
     Demo(infer::DemoArgs),
     /// Score a dataset folder against its ground truth.
@@ -104,7 +105,7 @@ fn main() -> ExitCode {
     let matches = Cli::command().get_matches();
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     let result = match cli.command {
-        Command::Infer(a) => infer::infer(a),
+        Command::Infer(a) => infer::infer(*a),
         Command::Demo(a) => infer::demo(a),
         Command::Eval(a) => eval::eval(a),
         Command::Bench(mut a) => {

@@ -261,6 +261,140 @@ fn base_preset_and_seeds() {
     assert_ne!(std::fs::read(&a).unwrap(), std::fs::read(&c).unwrap());
 }
 
+/// A real OAK-D pair of the stereodemo data (tests/data/oakd, MIT).
+fn oakd(name: &str) -> (PathBuf, PathBuf) {
+    let d = root().join("tests/data/oakd");
+    (d.join(format!("{name}_left.png")), d.join(format!("{name}_right.png")))
+}
+
+/// Reads a binary little-endian PLY of `x y z` floats and `red green blue` bytes.
+fn read_ply(p: &Path) -> Vec<([f32; 3], [u8; 3])> {
+    let bytes = std::fs::read(p).unwrap();
+    let end = bytes
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .expect("end_header")
+        + 11;
+    let head = String::from_utf8(bytes[..end].to_vec()).unwrap();
+    assert!(head.starts_with("ply\nformat binary_little_endian 1.0\n"), "{head}");
+    for prop in [
+        "float x",
+        "float y",
+        "float z",
+        "uchar red",
+        "uchar green",
+        "uchar blue",
+    ] {
+        assert!(head.contains(&format!("property {prop}\n")), "{head}");
+    }
+    let n: usize = head
+        .lines()
+        .find_map(|l| l.strip_prefix("element vertex "))
+        .and_then(|v| v.parse().ok())
+        .expect("vertex count");
+    let body = &bytes[end..];
+    assert_eq!(body.len(), n * 15, "the body holds exactly the declared vertices");
+    body.chunks_exact(15)
+        .map(|c| {
+            let f = |o: usize| f32::from_le_bytes(c[o..o + 4].try_into().unwrap());
+            ([f(0), f(4), f(8)], [c[12], c[13], c[14]])
+        })
+        .collect()
+}
+
+#[test]
+fn metric_depth_and_points_on_a_real_pair() {
+    let t = tempfile::tempdir().unwrap();
+    let p = |n: &str| t.path().join(n);
+    let (l, r) = oakd("desk");
+    let calib = root().join("tests/data/oakd/stereodemo_calibration.json");
+    let (disp, zpfm, zpng, ply) = (p("d.pfm"), p("z.pfm"), p("z.png"), p("c.ply"));
+    let base = ["infer", s(&l), s(&r), "-o", s(&disp), "--calib", s(&calib)];
+    ok(&[&base[..], &["--depth", s(&zpfm), "--points", s(&ply)]].concat());
+    ok(&[&base[..], &["--depth", s(&zpng), "--max-uncertainty", "2"]].concat());
+    let (w, h, d) = read_pfm(&disp);
+    let (_, _, z) = read_pfm(&zpfm);
+    assert_eq!((w, h, z.len()), (640, 480, d.len()));
+    // Depth is fx·B / d (cx0 = cx1 in this calibration) wherever d > 0, 0 elsewhere.
+    let fb = 451.034_454_345_703_1_f64 * 0.075;
+    for (&zi, &di) in z.iter().zip(&d) {
+        let want = if di > 0.0 { (fb / di as f64) as f32 } else { 0.0 };
+        assert!((zi - want).abs() <= 1e-5 * want.max(1.0), "z {zi} for d {di}");
+    }
+    // An indoor desk scene: most known depths between 0.3 and 10 m.
+    let known: Vec<f32> = z.iter().copied().filter(|&v| v > 0.0).collect();
+    let near_far = known.iter().filter(|&&v| (0.3..10.0).contains(&v)).count();
+    assert!(
+        near_far * 10 > known.len() * 9,
+        "{near_far} of {} in range",
+        known.len()
+    );
+    // The 16-bit PNG holds millimetres; --max-uncertainty only removes pixels.
+    let mm = image::open(&zpng).unwrap().into_luma16();
+    assert_eq!((mm.width(), mm.height()), (640, 480));
+    let mut dropped = 0;
+    for (px, &zi) in mm.pixels().zip(&z) {
+        let v = px.0[0];
+        if v == 0 {
+            dropped += (zi > 0.0 && zi < 65.0) as usize;
+        } else {
+            assert!(
+                (v as f32 - zi * 1000.0).abs() <= 0.5 + 1e-3 * zi * 1000.0,
+                "{v} mm for {zi} m"
+            );
+        }
+    }
+    assert!(dropped > 0, "--max-uncertainty 2 dropped nothing");
+    // The cloud: one point per known pixel, z = depth, colours of the (grey) left image.
+    let pts = read_ply(&ply);
+    assert_eq!(pts.len(), known.len());
+    assert!(pts
+        .iter()
+        .all(|(q, c)| q[2] > 0.0 && q.iter().all(|v| v.is_finite()) && c[0] == c[1] && c[1] == c[2]));
+}
+
+#[test]
+fn calibration_files_in_every_form_give_the_same_depth() {
+    let t = tempfile::tempdir().unwrap();
+    let p = |n: &str| t.path().join(n);
+    let (l, r, _) = frame(0);
+    // One rig four ways: fx 200 px, baseline 0.1 m, cx0 = cx1 = 80 (the image centre).
+    std::fs::write(
+        p("rig.json"),
+        r#"{"fx": 200, "fy": 200, "cx0": 80, "cx1": 80, "cy": 32, "baseline_meters": 0.1}"#,
+    )
+    .unwrap();
+    let yaml = "%YAML:1.0\n---\nP1: !!opencv-matrix\n   rows: 3\n   cols: 4\n   dt: d\n   data: [ 200., 0., 80., 0., 0., 200., 32., 0., 0., 0., 1., 0. ]\nP2: !!opencv-matrix\n   rows: 3\n   cols: 4\n   dt: d\n   data: [ 200., 0., 80., -20000., 0., 200., 32., 0., 0., 0., 1., 0. ]\n";
+    std::fs::write(p("rig.yml"), yaml).unwrap();
+    let xml = "<?xml version=\"1.0\"?>\n<opencv_storage>\n<Q type_id=\"opencv-matrix\">\n  <rows>4</rows>\n  <cols>4</cols>\n  <dt>d</dt>\n  <data>\n    1. 0. 0. -80. 0. 1. 0. -32. 0. 0. 0. 200. 0. 0. 10. 0.</data></Q>\n</opencv_storage>\n";
+    std::fs::write(p("rig.xml"), xml).unwrap();
+    let run = |extra: &[&str], out: &str| -> Vec<f32> {
+        let o = p(out);
+        ok(&[
+            &["infer", s(&l), s(&r), "-o", s(&p("d.pfm")), "--depth", s(&o)][..],
+            extra,
+        ]
+        .concat());
+        read_pfm(&o).2
+    };
+    let (json, yml, xmlp) = (p("rig.json"), p("rig.yml"), p("rig.xml"));
+    let want = run(&["--calib", s(&json)], "a.pfm");
+    assert!(want.iter().any(|&v| v > 0.0));
+    let same = |got: Vec<f32>, what: &str| {
+        assert_eq!(got.len(), want.len());
+        for (a, b) in got.iter().zip(&want) {
+            assert!((a - b).abs() <= 1e-6 * b.max(1.0), "{what}: {a} vs {b}");
+        }
+    };
+    // The YAML's baseline is in millimetres (P2[0][3] = −fx·100 mm).
+    same(
+        run(&["--calib", s(&yml), "--baseline-scale", "0.001"], "b.pfm"),
+        "P1/P2",
+    );
+    same(run(&["--calib", s(&xmlp)], "c.pfm"), "Q");
+    same(run(&["--fx", "200", "--baseline", "0.1"], "e.pfm"), "--fx");
+}
+
 #[test]
 fn jpeg_ppm_and_grayscale_inputs() {
     let t = tempfile::tempdir().unwrap();
@@ -581,6 +715,13 @@ fn bad_input_fails_cleanly() {
     );
     let (badmodel, tampered, cjpg, txt) = (owned("badmodel"), owned("tampered"), owned("c.jpg"), owned("out.txt"));
     let (random, random_tgz) = (owned("random.bin"), owned("random.tgz"));
+    std::fs::write(p("bad.json"), r#"{"fx": 451.0, "cx0": 300, "cy": 250}"#).unwrap();
+    std::fs::write(
+        p("bad.yml"),
+        "%YAML:1.0\n---\nK1: !!opencv-matrix\n   rows: 1\n   cols: 1\n   dt: d\n   data: [ 1. ]\n",
+    )
+    .unwrap();
+    let (badcalib, badyaml, zpfm) = (owned("bad.json"), owned("bad.yml"), owned("z.pfm"));
     let (dir, gts, syn) = (s(t.path()), s(&g), synthetic());
     let syn = s(&syn);
     let cases: Vec<(Vec<&str>, &str)> = vec![
@@ -631,6 +772,51 @@ fn bad_input_fails_cleanly() {
         (vec!["bench", "--threads", "2", "--thread-counts", "1"], "not both"),
         (vec!["bench", "--precision", "f32", "--precisions", "int8"], "not both"),
         (vec!["model", "check", "/no/such/bundle"], "cannot read"),
+        (vec!["infer", ls, rs, "-o", o, "--depth", &zpfm], "need the rig"),
+        (
+            vec!["infer", ls, rs, "-o", o, "--calib", &badcalib, "--depth", &zpfm],
+            "no number `baseline_meters`",
+        ),
+        (
+            vec!["infer", ls, rs, "-o", o, "--calib", &garbage, "--depth", &zpfm],
+            "calibration",
+        ),
+        (
+            vec!["infer", ls, rs, "-o", o, "--calib", &badyaml, "--depth", &zpfm],
+            "neither P1 and P2 nor Q",
+        ),
+        (
+            vec![
+                "infer",
+                ls,
+                rs,
+                "-o",
+                o,
+                "--fx=-3",
+                "--baseline",
+                "0.1",
+                "--depth",
+                &zpfm,
+            ],
+            "positive",
+        ),
+        (
+            vec![
+                "infer",
+                ls,
+                rs,
+                "-o",
+                o,
+                "--fx",
+                "200",
+                "--baseline",
+                "0.1",
+                "--points",
+                &txt,
+            ],
+            ".ply",
+        ),
+        (vec!["infer", ls, rs, "-o", o, "--calib", &badcalib], "apply to --depth"),
     ];
     assert!(cases.len() >= 15);
     for (args, expect) in &cases {
