@@ -282,6 +282,23 @@ pub struct DemoArgs {
     pub model: ModelArgs,
 }
 
+/// The demo's files `names` in `dir`, checked before any work.
+fn demo_outputs(dir: &Path, names: &[&str]) -> Result<(Outputs, Vec<PathBuf>)> {
+    let paths: Vec<PathBuf> = names.iter().map(|n| dir.join(n)).collect();
+    let refs: Vec<&Path> = paths.iter().map(PathBuf::as_path).collect();
+    let out = Outputs::new(&[]);
+    for p in &refs {
+        out.check(p, &refs)?;
+    }
+    Ok((out, paths))
+}
+
+/// The `wrote …` line of the demo's files.
+fn print_wrote(paths: &[PathBuf]) {
+    let names: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
+    println!("wrote {}", names.join(", "));
+}
+
 /// An image compiled into the binary, as RGB.
 fn decode(bytes: &[u8]) -> Result<Rgb> {
     let img = image::load_from_memory(bytes).context("built-in image")?.to_rgb8();
@@ -301,12 +318,7 @@ pub fn demo(a: DemoArgs) -> Result<ExitCode> {
         "disparity_color.png",
         "ground_truth_color.png",
     ];
-    let paths: Vec<PathBuf> = names.iter().map(|n| a.out.join(n)).collect();
-    let mut out = Outputs::new(&[]);
-    let refs: Vec<&Path> = paths.iter().map(PathBuf::as_path).collect();
-    for p in &refs {
-        out.check(p, &refs)?;
-    }
+    let (mut out, paths) = demo_outputs(&a.out, &names)?;
     let (left, right) = (decode(embedded::SAMPLE_LEFT)?, decode(embedded::SAMPLE_RIGHT)?);
     let gt = io::parse_pfm(embedded::SAMPLE_DISPARITY).context("built-in sample")?;
     let (mut p, method) = a.model.prepare(false)?;
@@ -348,13 +360,7 @@ pub fn demo(a: DemoArgs) -> Result<ExitCode> {
         o.timings.total.as_secs_f64() * 1e3,
         o.timings.plan.as_secs_f64() * 1e3
     );
-    println!(
-        "wrote {}",
-        refs.iter()
-            .map(|p| p.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
+    print_wrote(&paths);
     #[cfg(feature = "onnx")]
     real_pair(&a, &mut p, &method)?;
     Ok(ExitCode::SUCCESS)
@@ -371,12 +377,7 @@ fn real_pair(a: &DemoArgs, p: &mut dv_tract::Pipeline, method: &run::Method) -> 
         "real_disparity_color.png",
         "real_LICENSE.txt",
     ];
-    let paths: Vec<PathBuf> = names.iter().map(|n| a.out.join(n)).collect();
-    let refs: Vec<&Path> = paths.iter().map(PathBuf::as_path).collect();
-    let mut out = Outputs::new(&[]);
-    for p in &refs {
-        out.check(p, &refs)?;
-    }
+    let (mut out, paths) = demo_outputs(&a.out, &names)?;
     let (left, right) = (decode(real::LEFT)?, decode(real::RIGHT)?);
     let o = run::frame(p, &left, &right, method, a.model.seed)?;
     let disp = Map::new(o.width, o.height, o.disparity);
@@ -414,12 +415,6 @@ fn real_pair(a: &DemoArgs, p: &mut dv_tract::Pipeline, method: &run::Method) -> 
         at(0.95),
         o.timings.total.as_secs_f64() * 1e3
     );
-    println!(
-        "wrote {}",
-        refs.iter()
-            .map(|p| p.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
+    print_wrote(&paths);
     Ok(())
 }

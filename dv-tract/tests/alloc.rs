@@ -237,7 +237,11 @@ fn huge_pages_back_fresh_large_blocks() {
     for (name, addr) in [("zeroed", zeroed.as_ptr() as usize), ("written", v.as_ptr() as usize)] {
         // A whole 2 MB page inside the block: the part the allocator marks.
         let inner = addr.next_multiple_of(2 << 20) + (2 << 20);
-        assert_eq!(advised_huge(inner), Some(true), "the {name} block is not advised MADV_HUGEPAGE");
+        assert_eq!(
+            advised_huge(inner),
+            Some(true),
+            "the {name} block is not advised MADV_HUGEPAGE"
+        );
     }
     GLOBAL.set_huge_pages(false);
     drop((zeroed, v));
