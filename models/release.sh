@@ -11,11 +11,11 @@ $PY -m models.export --ckpt "$CKPT" --out models/bundle "$@"
 $PY -m models.quantize --bundle models/bundle --ckpt "$CKPT"
 $PY -m models.fixtures --ckpt "$CKPT" --out tests/fixtures
 # dv reads the folder it is given; rebuilt afterwards, it embeds the new bundles.
-cargo build -q -p dv-cli
-DV=${CARGO_TARGET_DIR:-target}/debug/dv
+cargo build -q --profile ci -p dv-cli
+DV=${CARGO_TARGET_DIR:-target}/ci/dv
 rm -rf models/bundle-nnef
 "$DV" model convert models/bundle models/bundle-nnef
-cargo build -q -p dv-cli
+cargo build -q --profile ci -p dv-cli
 OUT=$(mktemp -d)
 "$DV" demo --out "$OUT"
 cp "$OUT/disparity_color.png" dv-cli/assets/demo_disparity_color.png

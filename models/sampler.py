@@ -44,8 +44,14 @@ BUNDLE_DEFAULT = Config(3, "twohot", "filter", None, 1.0, 3.0, [0.0, 0.0, 0.0, 1
 
 
 def config(method: str) -> Config:
-    """A preset by name, or ``bundle-default``."""
-    return BUNDLE_DEFAULT if method == "bundle-default" else PRESETS[method]
+    """A preset by name, ``bundle-default``, or ``plain-N``: N steps from two-hot(d_base)
+    without renewal, the last step alone (``dv --steps N --no-renewal --no-integration``)."""
+    if method == "bundle-default":
+        return BUNDLE_DEFAULT
+    if method.startswith("plain-"):
+        n = int(method.removeprefix("plain-"))
+        return Config(n, "twohot", "filter", None, 1.0, 3.0, [0.0] * n + [1.0])
+    return PRESETS[method]
 
 
 @dataclass
