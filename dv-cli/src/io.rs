@@ -197,9 +197,7 @@ pub fn kitti_png_bytes(m: &Map) -> Result<Vec<u8>> {
             }
         })
         .collect();
-    let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(m.width as u32, m.height as u32, px)
-        .ok_or_else(|| anyhow!("map size mismatch"))?;
-    png_bytes(img)
+    gray16_png_bytes(m.width, m.height, px)
 }
 
 /// 16-bit grey PNG bytes.

@@ -248,9 +248,9 @@ fn opencv_matrix(text: &str, name: &str) -> Result<Matrix> {
         } else if let Some(i) = body.find(&yaml) {
             let s = &body[i + yaml.len()..];
             if k == "data" {
-                let (a, b) = (s.find('[').ok_or_else(|| anyhow!("{name}.data has no ["))?, s.find(']'));
-                let b = b.ok_or_else(|| anyhow!("{name}.data has no ]"))?;
-                Ok(&s[a + 1..b])
+                let a = s.find('[').ok_or_else(|| anyhow!("{name}.data has no ["))? + 1;
+                let b = s[a..].find(']').ok_or_else(|| anyhow!("{name}.data has no ]"))?;
+                Ok(&s[a..a + b])
             } else {
                 Ok(s.split(['\n', ',', '}']).next().unwrap_or(""))
             }
@@ -348,6 +348,18 @@ mod tests {
         let c = from_projections(&p1, &p2).unwrap();
         assert_eq!((c.fx, c.fy, c.cx0, c.cx1, c.cy), (450.0, 451.0, 300.0, 310.0, 250.0));
         assert!((c.baseline - 0.075).abs() < 1e-12);
+    }
+
+    #[test]
+    fn malformed_matrices_are_errors_not_panics() {
+        for text in [
+            "%YAML:1.0\nP1: !!opencv-matrix\n   rows: 1\n   cols: 1\n   data: ] [ 1.\n",
+            "%YAML:1.0\nP1: !!opencv-matrix\n   rows: 1\n   cols: 1\n   data: [ 1.\n",
+            "%YAML:1.0\nP1: !!opencv-matrix\n   rows: 2\n   cols: 1\n   data: [ 1. ]\n",
+            "<?xml version=\"1.0\"?><opencv_storage><P1><rows>1</rows><cols>1</cols><data>x</data></P1>",
+        ] {
+            assert!(opencv_matrix(text, "P1").is_err(), "{text}");
+        }
     }
 
     #[test]

@@ -180,19 +180,14 @@ fn manifest_error(text: &str, e: &toml::de::Error) -> Error {
 
 /// A parser's message as one short printable line: it may quote the bytes it choked on.
 fn printable(e: &dyn std::fmt::Display) -> String {
-    let text: String = e
-        .to_string()
-        .chars()
-        .map(|c| {
-            if c.is_control() || c == char::REPLACEMENT_CHARACTER {
-                '?'
-            } else {
-                c
-            }
-        })
-        .take(160)
-        .collect();
-    text
+    let safe = |c: char| {
+        if c.is_control() || c == char::REPLACEMENT_CHARACTER {
+            '?'
+        } else {
+            c
+        }
+    };
+    e.to_string().chars().map(safe).take(160).collect()
 }
 
 impl Bundle {
