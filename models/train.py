@@ -174,6 +174,10 @@ def main() -> None:
     opt = torch.optim.Adam(params, lr=a.lr)
     if os.path.exists(ckpt_path):
         ck = torch.load(ckpt_path, map_location=dev)
+        if a.stage == "dv" and any(not torch.equal(v, ck["encoder"][k]) for k, v in base["encoder"].items()):
+            # The DV stage trains on a frozen base: resuming it over a base trained further since
+            # would pair the old encoder with the new base aggregator.
+            raise SystemExit(f"{ckpt_path} was trained on another base.pt; move it away to start the DV stage anew")
         enc.load_state_dict(ck["encoder"])
         if a.stage == "base":
             base_agg.load_state_dict(ck["aggregator"])

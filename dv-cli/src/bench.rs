@@ -132,10 +132,10 @@ fn child(a: &BenchArgs) -> Result<ExitCode> {
     let (w, h) = a.size;
     let (left, right) = pair(w, h);
     let (mut p, method) = a.model.prepare(false)?;
-    let first = run::frame(&mut p, &left, &right, &method, a.model.seed)?;
+    let first = run::frame(&mut p, &left, &right, &method, a.model.seed, a.model.limit())?;
     let mut runs: Vec<Timings> = Vec::new();
     for _ in 0..a.runs {
-        runs.push(run::frame(&mut p, &left, &right, &method, a.model.seed)?.timings);
+        runs.push(run::frame(&mut p, &left, &right, &method, a.model.seed, a.model.limit())?.timings);
     }
     let stage = |f: &dyn Fn(&Timings) -> f64| median(runs.iter().map(f).collect());
     let passes = runs.first().map_or(0, |t| t.passes.len());

@@ -7,9 +7,7 @@ use crate::run::{self, Method, ModelArgs};
 use anyhow::{bail, Context, Result};
 use dv_tract::dv_core::metrics::{evaluate, Mean, Metrics};
 use dv_tract::Pipeline;
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::json;
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -49,15 +47,28 @@ struct Scored {
     name: String,
     metrics: Metrics,
     ms: f64,
+    /// DDIM steps run (fewer than the method's under `--deadline-ms` / `--max-steps`).
+    steps: usize,
+}
+
+/// One frame's result: its scores, time, steps run, disparity and ground truth.
+struct Shot {
+    metrics: Metrics,
+    ms: f64,
+    steps: usize,
+    disparity: Map,
+    gt: Map,
 }
 
 struct MethodResult {
     method: String,
+    /// The method's DDIM steps (a limit may run fewer).
+    steps: usize,
     frames: Vec<Scored>,
     failed: Vec<(String, String)>,
 }
 
-fn one(p: &mut Pipeline, f: &Frame, method: &Method, seed: u64, maxdisp: f32) -> Result<(Metrics, f64, Map, Map)> {
+fn one(p: &mut Pipeline, f: &Frame, method: &Method, model: &ModelArgs, maxdisp: f32) -> Result<Shot> {
     let left = io::read_rgb(&f.left)?;
     let right = io::read_rgb(&f.right)?;
     let gt = io::read_disparity(&f.gt)?;
@@ -70,10 +81,19 @@ fn one(p: &mut Pipeline, f: &Frame, method: &Method, seed: u64, maxdisp: f32) ->
             left.height
         );
     }
-    let o = run::frame(p, &left, &right, method, seed)?;
-    let m = evaluate(&o.disparity, &gt.data, maxdisp)?;
-    let d = Map::new(o.width, o.height, o.disparity);
-    Ok((m, o.timings.total.as_secs_f64() * 1e3, d, gt))
+    let o = run::frame(p, &left, &right, method, model.seed, model.limit())?;
+    Ok(Shot {
+        metrics: evaluate(&o.disparity, &gt.data, maxdisp)?,
+        ms: o.timings.total.as_secs_f64() * 1e3,
+        steps: o.steps_done,
+        disparity: Map::new(o.width, o.height, o.disparity),
+        gt,
+    })
+}
+
+/// Mean DDIM steps run over scored frames.
+fn mean_steps(frames: &[Scored]) -> f64 {
+    frames.iter().map(|s| s.steps as f64).sum::<f64>() / frames.len().max(1) as f64
 }
 
 fn error_map(d: &Map, gt: &Map) -> Vec<u8> {
@@ -138,22 +158,8 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     };
     let model_name = bundle.manifest().name.clone();
     let mut p = a.model.pipeline(bundle, false)?;
-    let bar = ProgressBar::new((frames.len() * methods.len()) as u64);
-    if std::io::stderr().is_terminal() {
-        bar.set_style(
-            ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed} < {eta}]")
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-    } else {
-        bar.set_draw_target(ProgressDrawTarget::hidden());
-    }
-    let say = |s: String| {
-        if bar.is_hidden() {
-            println!("{s}");
-        } else {
-            bar.println(s);
-        }
-    };
+    let bar = run::progress((frames.len() * methods.len()) as u64);
+    let say = |s: String| run::say(&bar, s);
     let mut results = Vec::new();
     for method in &methods {
         if !a.json {
@@ -168,13 +174,20 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         }
         let mut r = MethodResult {
             method: method.name().to_string(),
+            steps: method.steps(),
             frames: Vec::new(),
             failed: Vec::new(),
         };
         for f in &frames {
             bar.set_message(format!("{} {}", method.name(), f.name));
-            match one(&mut p, f, method, a.model.seed, maxdisp) {
-                Ok((m, ms, d, gt)) => {
+            match one(&mut p, f, method, &a.model, maxdisp) {
+                Ok(Shot {
+                    metrics: m,
+                    ms,
+                    steps,
+                    disparity: d,
+                    gt,
+                }) => {
                     if let Some(dir) = &a.error_maps {
                         let path = dir.join(format!("{}_{}.png", f.name.replace(['/', '\\'], "_"), method.name()));
                         let mut out = Outputs::new(&[&f.left, &f.right, &f.gt]);
@@ -190,6 +203,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
                         name: f.name.clone(),
                         metrics: m,
                         ms,
+                        steps,
                     });
                 }
                 Err(e) => {
@@ -205,6 +219,13 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
             r.frames.iter().for_each(|s| mean.add(&s.metrics));
             let ms = r.frames.iter().map(|s| s.ms).sum::<f64>() / r.frames.len().max(1) as f64;
             say(line(&format!("mean of {}", mean.images()), &mean.mean(), ms));
+            if a.model.limit() != dv_tract::Limit::Full && !r.frames.is_empty() {
+                say(format!(
+                    "DDIM steps run: mean {:.2} of {}",
+                    mean_steps(&r.frames),
+                    method.steps()
+                ));
+            }
         }
         results.push(r);
     }
@@ -218,10 +239,13 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
                 json!({
                     "method": r.method,
                     "mean": metrics_json(&mean.mean()),
+                    "steps": r.steps,
+                    "mean_steps_done": mean_steps(&r.frames),
                     "frames": r.frames.iter().map(|s| {
                         let mut v = metrics_json(&s.metrics);
                         v["name"] = json!(s.name);
                         v["time_ms"] = json!(s.ms);
+                        v["steps_done"] = json!(s.steps);
                         v
                     }).collect::<Vec<_>>(),
                     "failed": r.failed.iter().map(|(n, e)| json!({"name": n, "error": e})).collect::<Vec<_>>(),

@@ -3,8 +3,9 @@
 use crate::colormap;
 use crate::embedded;
 use crate::io::{self, Map, Outputs, Rgb};
-use crate::metric::{self, CalibArgs};
+use crate::metric::{self, Calib, CalibArgs};
 use crate::run::{self, ModelArgs};
+use crate::sequence;
 use anyhow::{bail, Context, Result};
 use dv_tract::dv_core::metrics::evaluate;
 use std::path::{Path, PathBuf};
@@ -51,16 +52,22 @@ impl ColorArgs {
   dv infer l.png r.png -o d.pfm --uncertainty u.pfm --model my-bundle.tgz --seed 7
   dv infer l.png r.png -o d.pfm --calib rig.json --depth depth.png --points cloud.ply
   dv infer l.png r.png -o d.pfm --calib stereo.yml --baseline-scale 0.001 --depth z.pfm
+  dv infer cam/left/ cam/right/ -o out/ --color out_color/ --deadline-ms 400 --json
+  dv infer 'rec/left_*.png' 'rec/right_*.png' -o out/ --ext png --calib rig.json --depth depth/
+
+Sequence mode (folders or quoted patterns): one model load, the next pair decoded while the
+current one runs, a frame that fails is reported and skipped (exit status 3).
 
 The output format follows the extension: .pfm (float, little-endian) or .png (KITTI 16-bit,
 value = disparity x 256, 0 = unknown). Inputs: PNG, JPEG, PPM or PGM (grayscale is replicated).")]
 pub struct InferArgs {
-    /// Left image of a rectified pair
+    /// Left image of a rectified pair; or a folder, or a quoted glob pattern, of left images
     pub left: PathBuf,
-    /// Right image
+    /// Right image; or a folder, or a quoted glob pattern (paired with LEFT by sorted name)
     pub right: PathBuf,
-    /// Disparity output (.pfm or .png)
-    #[arg(short, long, value_name = "FILE")]
+    /// Disparity output (.pfm or .png); a folder in sequence mode, as are --color,
+    /// --uncertainty, --depth and --points (each file named after its left image)
+    #[arg(short, long, value_name = "FILE|DIR")]
     pub output: PathBuf,
     /// Also write a colour picture of the disparity (PNG)
     #[arg(long, value_name = "FILE.png")]
@@ -76,6 +83,13 @@ pub struct InferArgs {
     /// The pixel whose filter steps.json records (default: the image centre)
     #[arg(long, value_name = "X,Y", value_parser = parse_point, requires = "save_steps")]
     pub probe: Option<(usize, usize)>,
+    /// Sequence mode: the file type of the disparity, uncertainty and depth files (pfm: float;
+    /// png: 16-bit, disparity x 256 or depth in mm)
+    #[arg(long, value_enum, default_value = "pfm")]
+    pub ext: sequence::Ext,
+    /// Print a JSON summary on stdout (per-frame latency, DDIM steps run, failures)
+    #[arg(long)]
+    pub json: bool,
     #[command(flatten)]
     pub colors: ColorArgs,
     #[command(flatten)]
@@ -164,22 +178,130 @@ fn check_png(path: &Path) -> Result<()> {
     Ok(())
 }
 
-pub fn infer(a: InferArgs) -> Result<ExitCode> {
-    // Inputs and every output are checked before any graph work: a bad path fails in
-    // milliseconds, and nothing is written unless the whole frame succeeds.
-    let left = io::read_rgb(&a.left)?;
-    let right = io::read_rgb(&a.right)?;
-    if (left.width, left.height) != (right.width, right.height) {
+/// Where one pair's outputs go.
+pub struct Targets {
+    /// The disparity (.pfm or .png).
+    pub disparity: PathBuf,
+    /// The colour picture (.png).
+    pub color: Option<PathBuf>,
+    /// The uncertainty (.pfm or .png).
+    pub uncertainty: Option<PathBuf>,
+    /// Metric depth (.pfm metres or .png millimetres).
+    pub depth: Option<PathBuf>,
+    /// The point cloud (.ply).
+    pub points: Option<PathBuf>,
+}
+
+impl Targets {
+    /// One pair's outputs as `dv infer`'s options name them.
+    fn of(a: &InferArgs) -> Targets {
+        Targets {
+            disparity: a.output.clone(),
+            color: a.color.clone(),
+            uncertainty: a.uncertainty.clone(),
+            depth: a.metric.depth.clone(),
+            points: a.metric.points.clone(),
+        }
+    }
+
+    /// Every path, the disparity first.
+    pub fn paths(&self) -> Vec<&Path> {
+        let mut all: Vec<&Path> = vec![&self.disparity];
+        all.extend(self.color.as_deref());
+        all.extend(self.uncertainty.as_deref());
+        all.extend(self.depth.as_deref());
+        all.extend(self.points.as_deref());
+        all
+    }
+
+    /// Checks every path (and `extra`, e.g. `--save-steps` files) before any work.
+    pub fn check(&self, out: &Outputs, extra: &[&Path]) -> Result<()> {
+        let mut all = self.paths();
+        all.extend_from_slice(extra);
+        for p in &all {
+            out.check(p, &all)?;
+        }
+        io::check_disparity_path(&self.disparity)?;
+        if let Some(u) = &self.uncertainty {
+            io::check_disparity_path(u)?;
+        }
+        if let Some(c) = &self.color {
+            check_png(c)?;
+        }
+        Ok(())
+    }
+}
+
+/// Stages every output of frame `o` into `out`; returns the lines worth printing (colour
+/// range, depth coverage).
+pub fn stage_outputs(
+    a: &InferArgs,
+    t: &Targets,
+    out: &mut Outputs,
+    left: &Rgb,
+    o: &dv_tract::Output,
+    calib: Option<&Calib>,
+) -> Result<Vec<String>> {
+    let mut said = Vec::new();
+    let disp = Map::new(o.width, o.height, o.disparity.clone());
+    out.stage(&t.disparity, &io::disparity_bytes(&t.disparity, &disp)?)?;
+    if let Some(u) = &t.uncertainty {
+        let m = Map::new(o.width, o.height, o.uncertainty.clone());
+        out.stage(u, &io::disparity_bytes(u, &m)?)?;
+    }
+    if let Some(c) = &t.color {
+        let (png, (lo, hi)) = a.colors.png(&disp)?;
+        out.stage(c, &png)?;
+        said.push(format!("colour range {lo:.1} to {hi:.1} px"));
+    }
+    if let Some(c) = calib {
+        let z = metric::depth(c, &disp.data, &o.uncertainty, a.metric.max_uncertainty);
+        if let Some(p) = &t.depth {
+            let bytes = if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("pfm")) {
+                io::pfm_bytes(&Map::new(o.width, o.height, z.clone()))
+            } else {
+                io::gray16_png_bytes(o.width, o.height, metric::millimetres(&z))?
+            };
+            out.stage(p, &bytes)?;
+        }
+        if let Some(p) = &t.points {
+            out.stage(p, &metric::ply(c, &z, &left.data, o.width))?;
+        }
+        let known = z.iter().filter(|&&v| v > 0.0).count();
+        said.push(format!(
+            "depth known at {:.1} % of the pixels (fx {:.1} px, baseline {:.4} m)",
+            100.0 * known as f64 / z.len().max(1) as f64,
+            c.fx,
+            c.baseline
+        ));
+    }
+    Ok(said)
+}
+
+/// Reads a rectified pair, which must have one size.
+pub fn read_pair(left: &Path, right: &Path) -> Result<(Rgb, Rgb)> {
+    let (l, r) = (io::read_rgb(left)?, io::read_rgb(right)?);
+    if (l.width, l.height) != (r.width, r.height) {
         bail!(
             "{} is {}x{} but {} is {}x{}: a rectified pair has one size",
-            a.left.display(),
-            left.width,
-            left.height,
-            a.right.display(),
-            right.width,
-            right.height
+            left.display(),
+            l.width,
+            l.height,
+            right.display(),
+            r.width,
+            r.height
         );
     }
+    Ok((l, r))
+}
+
+pub fn infer(a: InferArgs) -> Result<ExitCode> {
+    if sequence::is_sequence(&a.left) || sequence::is_sequence(&a.right) {
+        return sequence::infer(&a);
+    }
+    // Inputs and every output are checked before any graph work: a bad path fails in
+    // milliseconds, and nothing is written unless the whole frame succeeds.
+    let (left, right) = read_pair(&a.left, &a.right)?;
     let calib = a.metric.resolve(left.width, left.height)?;
     let mut out = Outputs::new(&[&a.left, &a.right]);
     let bundle = a.model.bundle()?;
@@ -203,60 +325,17 @@ pub fn infer(a: InferArgs) -> Result<ExitCode> {
         None => None,
     };
     let step_paths = step_files.as_ref().map(StepFiles::paths).unwrap_or_default();
-    let mut all: Vec<&Path> = vec![&a.output];
-    all.extend(a.color.as_deref());
-    all.extend(a.uncertainty.as_deref());
-    all.extend(a.metric.depth.as_deref());
-    all.extend(a.metric.points.as_deref());
-    all.extend(step_paths.iter().map(PathBuf::as_path));
-    for p in &all {
-        out.check(p, &all)?;
-    }
-    io::check_disparity_path(&a.output)?;
-    if let Some(u) = &a.uncertainty {
-        io::check_disparity_path(u)?;
-    }
-    if let Some(c) = &a.color {
-        check_png(c)?;
-    }
+    let targets = Targets::of(&a);
+    let extra: Vec<&Path> = step_paths.iter().map(PathBuf::as_path).collect();
+    targets.check(&out, &extra)?;
     let mut p = a.model.pipeline(bundle, step_files.is_some())?;
-    let mut o = run::frame(&mut p, &left, &right, &method, a.model.seed)?;
+    let mut o = run::frame(&mut p, &left, &right, &method, a.model.seed, a.model.limit())?;
     if let Some(sf) = &step_files {
         sf.stage(&mut out, &mut o)?;
     }
-    let disp = Map::new(o.width, o.height, o.disparity);
-    out.stage(&a.output, &io::disparity_bytes(&a.output, &disp)?)?;
-    if let Some(u) = &a.uncertainty {
-        let m = Map::new(o.width, o.height, o.uncertainty.clone());
-        out.stage(u, &io::disparity_bytes(u, &m)?)?;
-    }
-    if let Some(c) = &a.color {
-        let (png, (lo, hi)) = a.colors.png(&disp)?;
-        out.stage(c, &png)?;
-        eprintln!("colour range {lo:.1} to {hi:.1} px");
-    }
-    if let Some(c) = calib {
-        let z = metric::depth(&c, &disp.data, &o.uncertainty, a.metric.max_uncertainty);
-        if let Some(p) = &a.metric.depth {
-            let bytes = if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("pfm")) {
-                io::pfm_bytes(&Map::new(o.width, o.height, z.clone()))
-            } else {
-                io::gray16_png_bytes(o.width, o.height, metric::millimetres(&z))?
-            };
-            out.stage(p, &bytes)?;
-        }
-        if let Some(p) = &a.metric.points {
-            out.stage(p, &metric::ply(&c, &z, &left.data, o.width))?;
-        }
-        let known = z.iter().filter(|&&v| v > 0.0).count();
-        eprintln!(
-            "depth known at {:.1} % of the pixels (fx {:.1} px, baseline {:.4} m)",
-            100.0 * known as f64 / z.len().max(1) as f64,
-            c.fx,
-            c.baseline
-        );
-    }
+    let said = stage_outputs(&a, &targets, &mut out, &left, &o, calib.as_ref())?;
     out.commit()?;
+    said.iter().for_each(|l| eprintln!("{l}"));
     eprintln!(
         "{}x{} with {} in {:.0} ms -> {}",
         o.width,
@@ -265,7 +344,40 @@ pub fn infer(a: InferArgs) -> Result<ExitCode> {
         o.timings.total.as_secs_f64() * 1e3,
         a.output.display()
     );
+    if let Some(line) = limit_report(&a.model, &method, &o) {
+        eprintln!("{line}");
+    }
+    if a.json {
+        let name = a.left.file_stem().map(|s| s.to_string_lossy()).unwrap_or_default();
+        sequence::print_single(&method, &name, &o)?;
+    }
     Ok(ExitCode::SUCCESS)
+}
+
+/// What a `--deadline-ms` / `--max-steps` run did, for stderr (`None` without a limit).
+pub fn limit_report(model: &ModelArgs, method: &run::Method, o: &dv_tract::Output) -> Option<String> {
+    let total = method.steps();
+    let ran = match o.steps_done {
+        0 if total > 0 => "the base pass alone".to_string(),
+        k => format!("{k} of {total} DDIM steps"),
+    };
+    let ms = o.timings.total.saturating_sub(o.timings.plan).as_secs_f64() * 1e3;
+    match model.limit() {
+        dv_tract::Limit::Full => None,
+        dv_tract::Limit::Steps(_) => Some(format!("ran {ran}")),
+        dv_tract::Limit::Deadline(d) => {
+            let late = ms > d.as_secs_f64() * 1e3 && o.steps_done == 0;
+            Some(format!(
+                "deadline {:.0} ms: ran {ran} in {ms:.0} ms{}",
+                d.as_secs_f64() * 1e3,
+                if late {
+                    " (missed: the base pass alone takes longer)"
+                } else {
+                    ""
+                }
+            ))
+        }
+    }
 }
 
 /// `dv demo`.
@@ -323,7 +435,7 @@ pub fn demo(a: DemoArgs) -> Result<ExitCode> {
     let gt = io::parse_pfm(embedded::SAMPLE_DISPARITY).context("built-in sample")?;
     let (mut p, method) = a.model.prepare(false)?;
     let maxdisp = p.bundle().manifest().maxdisp as f32;
-    let o = run::frame(&mut p, &left, &right, &method, a.model.seed)?;
+    let o = run::frame(&mut p, &left, &right, &method, a.model.seed, a.model.limit())?;
     let disp = Map::new(o.width, o.height, o.disparity);
     let m = evaluate(&disp.data, &gt.data, maxdisp)?;
     // One range for both pictures, so they compare by eye.
@@ -379,7 +491,7 @@ fn real_pair(a: &DemoArgs, p: &mut dv_tract::Pipeline, method: &run::Method) -> 
     ];
     let (mut out, paths) = demo_outputs(&a.out, &names)?;
     let (left, right) = (decode(real::LEFT)?, decode(real::RIGHT)?);
-    let o = run::frame(p, &left, &right, method, a.model.seed)?;
+    let o = run::frame(p, &left, &right, method, a.model.seed, a.model.limit())?;
     let disp = Map::new(o.width, o.height, o.disparity);
     let colors = ColorArgs {
         color_range: Some(colormap::robust_range(&disp.data)),

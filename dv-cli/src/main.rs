@@ -10,6 +10,7 @@ mod io;
 mod metric;
 mod model;
 mod run;
+mod sequence;
 
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use std::process::ExitCode;

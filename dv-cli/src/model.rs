@@ -119,7 +119,8 @@ fn check(b: Bundle, f16: bool) -> Result<()> {
             ..Options::default()
         };
         let mut pipe = Pipeline::new(b.clone(), options).with_context(|| format!("{p} graphs"))?;
-        let o = run::frame(&mut pipe, &img, &img, &method, 0).with_context(|| format!("{p} graphs"))?;
+        let o = run::frame(&mut pipe, &img, &img, &method, 0, dv_tract::Limit::Full)
+            .with_context(|| format!("{p} graphs"))?;
         if !o.disparity.iter().all(|d| d.is_finite()) {
             bail!("{p} graphs give a non-finite disparity");
         }

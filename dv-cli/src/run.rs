@@ -7,8 +7,11 @@ use anyhow::{bail, Context, Result};
 use dv_tract::bundle::{ablated_name, steps_name};
 use dv_tract::dv_core::config::{Config, Preset};
 use dv_tract::pipeline::{MAX_SIDE, MIN_SIDE};
-use dv_tract::{Bundle, Image, Options, Output, Pipeline, Precision};
+use dv_tract::{Bundle, Image, Limit, Options, Output, Pipeline, Precision};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use std::io::IsTerminal;
 use std::path::PathBuf;
+use std::time::Duration;
 
 /// Model and sampler options.
 #[derive(clap::Args, Debug, Clone)]
@@ -29,6 +32,14 @@ pub struct ModelArgs {
     /// Turn dense integration off: the last step alone (ablation)
     #[arg(long)]
     pub no_integration: bool,
+    /// Anytime inference: run DDIM steps only while the next fits in this many milliseconds
+    /// since the frame started (planning excluded); the base pass always runs, and a step cut
+    /// short stands alone (DESIGN.md §1.7)
+    #[arg(long, value_name = "MS", value_parser = parse_deadline)]
+    pub deadline_ms: Option<f64>,
+    /// Run at most K DDIM steps (0: the base pass alone): the deadline by count, deterministic
+    #[arg(long, value_name = "K", conflicts_with = "deadline_ms")]
+    pub max_steps: Option<usize>,
     /// Noise seed: the same seed and inputs give bit-identical outputs
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -114,6 +125,14 @@ pub fn parse_retain(s: &str) -> Result<Retain, String> {
 
 /// Whether frames set their own retain budget (`--retain auto`).
 static AUTO_RETAIN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Parses a positive, finite number of milliseconds.
+fn parse_deadline(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(ms) if ms.is_finite() && ms > 0.0 && ms < 1e9 => Ok(ms),
+        _ => Err(format!("`{s}` is not a positive number of milliseconds")),
+    }
+}
 
 /// Parses `f32`, `f16` or `int8`.
 pub fn parse_precision(s: &str) -> Result<Precision, String> {
@@ -208,6 +227,12 @@ impl ModelArgs {
         if let Some(d) = self.max_disp {
             pair("--max-disp", d.to_string());
         }
+        if let Some(ms) = self.deadline_ms {
+            pair("--deadline-ms", ms.to_string());
+        }
+        if let Some(k) = self.max_steps {
+            pair("--max-steps", k.to_string());
+        }
         let flags = [
             (self.no_renewal, "--no-renewal"),
             (self.no_integration, "--no-integration"),
@@ -287,6 +312,15 @@ impl ModelArgs {
 }
 
 impl ModelArgs {
+    /// How far each frame's schedule may run (`--deadline-ms`, `--max-steps`).
+    pub fn limit(&self) -> Limit {
+        match (self.deadline_ms, self.max_steps) {
+            (Some(ms), _) => Limit::Deadline(Duration::from_secs_f64(ms / 1e3)),
+            (None, Some(k)) => Limit::Steps(k),
+            (None, None) => Limit::Full,
+        }
+    }
+
     /// The bundle, the method and a pipeline, in one step.
     pub fn prepare(&self, keep_steps: bool) -> Result<(Pipeline, Method)> {
         let bundle = self.bundle()?;
@@ -295,8 +329,8 @@ impl ModelArgs {
     }
 }
 
-/// One frame with `method`.
-pub fn frame(p: &mut Pipeline, left: &Rgb, right: &Rgb, method: &Method, seed: u64) -> Result<Output> {
+/// One frame with `method`, its schedule cut short by `limit`.
+pub fn frame(p: &mut Pipeline, left: &Rgb, right: &Rgb, method: &Method, seed: u64, limit: Limit) -> Result<Output> {
     if AUTO_RETAIN.load(std::sync::atomic::Ordering::Relaxed) {
         crate::retain(p.retain_budget(left.width, left.height, AUTO_PEAK_MB << 20));
     }
@@ -304,6 +338,29 @@ pub fn frame(p: &mut Pipeline, left: &Rgb, right: &Rgb, method: &Method, seed: u
     let r = Image::new(right.width, right.height, &right.data);
     Ok(match method {
         Method::Base => p.run_base(&l, &r)?,
-        Method::Sampler(_, c) => p.run(&l, &r, c, seed)?,
+        Method::Sampler(_, c) => p.run_limited(&l, &r, c, seed, limit)?,
     })
+}
+
+/// A progress bar on stderr when it is a terminal, else hidden.
+pub fn progress(len: u64) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    if std::io::stderr().is_terminal() {
+        bar.set_style(
+            ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed} < {eta}]")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+    } else {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar
+}
+
+/// Prints a line on stdout above the progress bar.
+pub fn say(bar: &ProgressBar, line: String) {
+    if bar.is_hidden() {
+        println!("{line}");
+    } else {
+        bar.println(line);
+    }
 }

@@ -83,7 +83,7 @@ pub use metrics::Metrics;
 pub use noise::{NoiseSource, Pcg32, Replay};
 pub use pointwise::Pointwise;
 pub use renewal::Renewal;
-pub use sampler::{Aggregator, Sampler, StepReport};
+pub use sampler::{Aggregator, Budget, MaxSteps, Sampler, StepReport, Unlimited};
 pub use schedule::{Schedule, MAX_STEPS, T};
 pub use upsample::UpsampleHead;
 pub use volume::{Features, Recipe, VolumeData, VolumeView};

@@ -61,6 +61,43 @@ pub struct StepReport<'a> {
     pub reliable: &'a [f32],
 }
 
+/// Anytime inference (DESIGN §1.7): asked after each aggregator pass, before its regression,
+/// whether the sampler may run another DDIM step. Answering `false` makes the pass just run
+/// the last one: its regression, alone, is the output (the integration weights belong to the
+/// whole schedule, so a cut-short run does not integrate). The result depends only on the
+/// answers, so a frame cut after `k` steps is deterministic given `k`.
+pub trait Budget {
+    /// `done` DDIM steps have run (0: only the base pass); may step `done + 1` run?
+    fn another(&mut self, done: usize) -> bool;
+}
+
+/// Every step of the schedule: [`Sampler::run`]'s budget.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Unlimited;
+
+impl Budget for Unlimited {
+    fn another(&mut self, _done: usize) -> bool {
+        true
+    }
+}
+
+/// At most this many DDIM steps (0: the base pass alone, for a configuration that has one):
+/// the step-count twin of a deadline, for tests and accuracy curves.
+#[derive(Debug, Clone, Copy)]
+pub struct MaxSteps(pub usize);
+
+impl Budget for MaxSteps {
+    fn another(&mut self, done: usize) -> bool {
+        done < self.0
+    }
+}
+
+impl<F: FnMut(usize) -> bool> Budget for F {
+    fn another(&mut self, done: usize) -> bool {
+        self(done)
+    }
+}
+
 /// A validated configuration with its DDIM coefficients and the bundle's time-bias table.
 #[derive(Debug, Clone)]
 pub struct Sampler<'b, const L: usize> {
@@ -109,7 +146,23 @@ impl<'b, const L: usize> Sampler<'b, L> {
         noise: &mut N,
         ws: &mut Workspace<'_, L>,
     ) -> Result<(), SampleError<A::Error>> {
-        self.sample(volume, agg, noise, ws, false, |_| {})
+        self.sample(volume, agg, noise, ws, false, &mut Unlimited, |_| {})
+            .map(|_| ())
+    }
+
+    /// [`Sampler::run`] under a [`Budget`]: returns how many DDIM steps ran (0: the base pass
+    /// alone; a configuration without a base always runs its first step). With every answer
+    /// `true` the result is [`Sampler::run`]'s, bit for bit; cut after `k < S` steps it is
+    /// step `k`'s disparity and uncertainty as [`Sampler::run_observed`] reports them.
+    pub fn run_anytime<A: Aggregator, N: NoiseSource, B: Budget + ?Sized>(
+        &self,
+        volume: &VolumeView<'_>,
+        agg: &mut A,
+        noise: &mut N,
+        ws: &mut Workspace<'_, L>,
+        budget: &mut B,
+    ) -> Result<usize, SampleError<A::Error>> {
+        self.sample(volume, agg, noise, ws, false, budget, |_| {})
     }
 
     /// [`Sampler::run`], calling `observer` after every step (per-step disparities, the
@@ -122,20 +175,38 @@ impl<'b, const L: usize> Sampler<'b, L> {
         ws: &mut Workspace<'_, L>,
         observer: F,
     ) -> Result<(), SampleError<A::Error>> {
-        self.sample(volume, agg, noise, ws, true, observer)
+        self.sample(volume, agg, noise, ws, true, &mut Unlimited, observer)
+            .map(|_| ())
+    }
+
+    /// [`Sampler::run_observed`] under a [`Budget`]; returns how many DDIM steps ran (see
+    /// [`Sampler::run_anytime`]).
+    pub fn run_observed_anytime<A: Aggregator, N: NoiseSource, B: Budget + ?Sized, F: FnMut(&StepReport<'_>)>(
+        &self,
+        volume: &VolumeView<'_>,
+        agg: &mut A,
+        noise: &mut N,
+        ws: &mut Workspace<'_, L>,
+        budget: &mut B,
+        observer: F,
+    ) -> Result<usize, SampleError<A::Error>> {
+        self.sample(volume, agg, noise, ws, true, budget, observer)
     }
 
     /// The reverse process (DESIGN §1.4); `every_step_full` regresses every step at every
     /// pixel (the observer sees them), else only the steps integration or the output needs.
-    fn sample<A: Aggregator, N: NoiseSource, F: FnMut(&StepReport<'_>)>(
+    /// Returns the steps run (`budget` may cut the schedule short, DESIGN §1.7).
+    #[allow(clippy::too_many_arguments)]
+    fn sample<A: Aggregator, N: NoiseSource, B: Budget + ?Sized, F: FnMut(&StepReport<'_>)>(
         &self,
         volume: &VolumeView<'_>,
         agg: &mut A,
         noise: &mut N,
         ws: &mut Workspace<'_, L>,
         every_step_full: bool,
+        budget: &mut B,
         mut observer: F,
-    ) -> Result<(), SampleError<A::Error>> {
+    ) -> Result<usize, SampleError<A::Error>> {
         let grid = ws.grid;
         if volume.levels() != L || volume.h() != grid.h() || volume.w() != grid.w() {
             return Err(Error::Dimensions("volume does not match the workspace grid or L").into());
@@ -156,6 +227,14 @@ impl<'b, const L: usize> Sampler<'b, L> {
         if has_base {
             agg.base(volume, ws.cost).map_err(SampleError::Aggregator)?;
             finite("base cost", ws.cost)?;
+            if !budget.another(0) {
+                // Cut before the first step: the base alone is the output.
+                agg.regress::<L>(ws.cost, grid, Pixels::All, ws.base, Some(ws.uncertainty))?;
+                ws.base_full = true;
+                integrate::accumulate(ws.output, ws.base, 1.0, true)?;
+                ws.reliable.fill(0.0);
+                return Ok(0);
+            }
             // The base's uncertainty feeds nothing (renewal tests each step's own).
             agg.regress::<L>(ws.cost, grid, base_pixels, &mut ws.base[..nb], None)?;
             ws.base_full = base_pixels == Pixels::All;
@@ -182,13 +261,20 @@ impl<'b, const L: usize> Sampler<'b, L> {
             agg.filtered(volume, ws.filter, ws.cost)
                 .map_err(SampleError::Aggregator)?;
             finite("filtered cost", ws.cost)?;
-            let (weight, first) = (cfg.weights[i + 1], i == 0 && !has_base);
-            let full = every_step_full || weight != 0.0 || step.update.is_none();
+            // A step the budget makes the last stands alone (DESIGN §1.7).
+            let cut = step.update.is_some() && !budget.another(i + 1);
+            let last = cut || step.update.is_none();
+            let (weight, first) = if cut {
+                (1.0, true)
+            } else {
+                (cfg.weights[i + 1], i == 0 && !has_base)
+            };
+            let full = every_step_full || weight != 0.0 || last;
             let pixels = if full { Pixels::All } else { Pixels::Centres };
             let n = pixels.len(grid);
             // A step's uncertainty feeds renewal, the observer and (last step) the output;
             // without those it is not computed (~a quarter of a full regression).
-            let with_u = every_step_full || cfg.renewal.is_some() || step.update.is_none();
+            let with_u = every_step_full || cfg.renewal.is_some() || last;
             let d = &mut ws.step_disparity[..n];
             let u = with_u.then_some(&mut ws.uncertainty[..n]);
             agg.regress::<L>(ws.cost, grid, pixels, d, u)?;
@@ -212,11 +298,13 @@ impl<'b, const L: usize> Sampler<'b, L> {
                 uncertainty: ws.uncertainty,
                 reliable: ws.reliable,
             });
-            let Some(update) = step.update else { break };
+            let Some(update) = step.update.filter(|_| !last) else {
+                return Ok(i + 1);
+            };
             twohot::reduce(d, grid, maxdisp, ws.reduced)?;
             self.advance(step, update.into(), ws, noise)?;
         }
-        Ok(())
+        Ok(self.steps.len())
     }
 
     /// DDIM update and renewal after a step's regression and reduction: `x ← sqrt(ᾱ_next)·x̂0 + c·ε + σ·z`,

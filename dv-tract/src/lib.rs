@@ -31,4 +31,4 @@ pub use convert::to_nnef;
 pub use dv_core;
 pub use error::{Error, Result};
 pub use graph::Precision;
-pub use pipeline::{Image, Options, Output, Pipeline, Step, Timings};
+pub use pipeline::{Image, Limit, Options, Output, Pipeline, Step, Timings};

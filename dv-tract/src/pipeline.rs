@@ -88,6 +88,39 @@ impl Default for Options {
     }
 }
 
+/// How far a frame's DDIM schedule may run (anytime inference, DESIGN §1.7).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Limit {
+    /// Every step of the configuration.
+    #[default]
+    Full,
+    /// At most this many steps (0: the base pass alone): a deadline's deterministic twin.
+    Steps(usize),
+    /// As many steps as fit in this time since the frame started (planning excluded); the
+    /// base pass always runs, and a frame is late by at most one step's time.
+    Deadline(Duration),
+}
+
+/// [`Limit::Deadline`] as a sampler budget: another step while the time so far plus the
+/// longest pass-to-pass interval of the frame fits.
+struct DeadlineBudget {
+    limit: Duration,
+    /// The frame's start, planning excluded (the deadline's zero).
+    start: Instant,
+    /// The sampler's start, then the last question.
+    last: Instant,
+    longest: Duration,
+}
+
+impl dv_core::Budget for DeadlineBudget {
+    fn another(&mut self, _done: usize) -> bool {
+        let now = Instant::now();
+        self.longest = self.longest.max(now - self.last);
+        self.last = now;
+        now - self.start + self.longest <= self.limit
+    }
+}
+
 /// Wall time of each stage of the last frame.
 #[derive(Debug, Clone, Default)]
 pub struct Timings {
@@ -160,6 +193,9 @@ pub struct Output {
     pub base: Option<Vec<f32>>,
     /// Every DDIM step's record, when [`Options::keep_steps`] is set.
     pub steps: Vec<Step>,
+    /// DDIM steps run: the configuration's, or fewer when a [`Limit`] cut the frame short
+    /// (0 for [`Pipeline::run_base`]).
+    pub steps_done: usize,
     /// Stage timings.
     pub timings: Timings,
 }
@@ -1179,11 +1215,24 @@ impl Pipeline {
 
     /// One frame with the seeded PCG32 noise.
     pub fn run(&mut self, left: &Image<'_>, right: &Image<'_>, config: &Config, seed: u64) -> Result<Output> {
+        self.run_limited(left, right, config, seed, Limit::Full)
+    }
+
+    /// [`Pipeline::run`] with the schedule cut short by `limit` ([`Output::steps_done`] says
+    /// how far it ran).
+    pub fn run_limited(
+        &mut self,
+        left: &Image<'_>,
+        right: &Image<'_>,
+        config: &Config,
+        seed: u64,
+        limit: Limit,
+    ) -> Result<Output> {
         let mut noise = BandedNoise {
             rng: Pcg32::new(seed),
             threads: self.options.threads,
         };
-        self.run_with_noise(left, right, config, &mut noise)
+        self.run_with_noise_limited(left, right, config, &mut noise, limit)
     }
 
     /// Checks the pair, plans, pads, normalises, encodes and builds the f16 volume.
@@ -1263,6 +1312,7 @@ impl Pipeline {
             disparity,
             uncertainty,
             steps: Vec::new(),
+            steps_done: 0,
             timings: Timings {
                 total: t_start.elapsed(),
                 ..timings
@@ -1277,6 +1327,18 @@ impl Pipeline {
         right: &Image<'_>,
         config: &Config,
         noise: &mut N,
+    ) -> Result<Output> {
+        self.run_with_noise_limited(left, right, config, noise, Limit::Full)
+    }
+
+    /// [`Pipeline::run_with_noise`] under a [`Limit`].
+    pub fn run_with_noise_limited<N: NoiseSource>(
+        &mut self,
+        left: &Image<'_>,
+        right: &Image<'_>,
+        config: &Config,
+        noise: &mut N,
+        limit: Limit,
     ) -> Result<Output> {
         let t_start = Instant::now();
         config.validate()?; // before any graph work
@@ -1293,8 +1355,27 @@ impl Pipeline {
         let keep = self.options.keep_steps;
         let mut steps = Vec::new();
         let mut observed = Ok(());
+        let mut full = dv_core::Unlimited;
+        let mut steps_at_most = dv_core::MaxSteps(0);
+        let mut deadline = DeadlineBudget {
+            limit: Duration::ZERO,
+            start: t_start + timings.plan,
+            last: t0,
+            longest: Duration::ZERO,
+        };
+        let budget: &mut dyn dv_core::Budget = match limit {
+            Limit::Full => &mut full,
+            Limit::Steps(k) => {
+                steps_at_most.0 = k;
+                &mut steps_at_most
+            }
+            Limit::Deadline(d) => {
+                deadline.limit = d;
+                &mut deadline
+            }
+        };
         let ran = if keep {
-            sampler.run_observed(&view, &mut graphs, noise, &mut ws, |r| {
+            sampler.run_observed_anytime(&view, &mut graphs, noise, &mut ws, budget, |r| {
                 if observed.is_ok() {
                     match dv_core::filter::mean_entropy(r.filter, LEVELS) {
                         Ok(entropy) => steps.push(Step {
@@ -1312,9 +1393,9 @@ impl Pipeline {
             })
         } else {
             // Steps nobody keeps are regressed at the cell centres only (bit-identical output).
-            sampler.run(&view, &mut graphs, noise, &mut ws)
+            sampler.run_anytime(&view, &mut graphs, noise, &mut ws, budget)
         };
-        ran.map_err(|e| match e {
+        let steps_done = ran.map_err(|e| match e {
             dv_core::SampleError::Core(c) => Error::Core(c),
             dv_core::SampleError::Aggregator(a) => a,
         })?;
@@ -1334,6 +1415,7 @@ impl Pipeline {
             uncertainty: f.crop(ws.uncertainty()),
             base: ws.base_disparity().map(|b| f.crop(b)),
             steps,
+            steps_done,
             timings: Timings {
                 total: t_start.elapsed(),
                 ..timings

@@ -1,0 +1,6 @@
+//! End-to-end tests of the built `dv` binary (compiled as a test of `dv-cli`, so cargo builds
+//! the binary first).
+
+mod cli;
+mod common;
+mod robot;
