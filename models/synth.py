@@ -26,6 +26,7 @@ No benchmark images are used anywhere. Deterministic per seed; splits use disjoi
 (see ``SPLITS``); ``models/splits/*.sha256`` pin the validation and test splits.
 
     python -m models.synth --split test --count 50 --out data/synthetic/test
+    python -m models.synth --split val --count 8 --frames 10 --out data/sequences/val   # video
 """
 
 from __future__ import annotations
@@ -179,8 +180,10 @@ def _row_sample(a: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.take_along_axis(a, x0, 1) * (1 - f) + np.take_along_axis(a, x1, 1) * f
 
 
-def _camera(rng: np.random.Generator, img: np.ndarray, scene_gain: float) -> np.ndarray:
-    """One view's sensor and optics: exposure and white balance, vignetting, gamma, blur, noise."""
+def _camera(rng: np.random.Generator, img: np.ndarray, scene_gain: float, noise_rng: np.random.Generator | None = None) -> np.ndarray:
+    """One view's sensor and optics: exposure and white balance, vignetting, gamma, blur, noise.
+    ``noise_rng`` (a sequence's later frames) draws the sensor noise afresh; ``rng`` still
+    draws it too, so the rig's other settings stay those of the sequence's first frame."""
     import cv2
 
     h, w = img.shape[:2]
@@ -200,7 +203,10 @@ def _camera(rng: np.random.Generator, img: np.ndarray, scene_gain: float) -> np.
             k[int(round(n + s * np.sin(ang))), int(round(n + s * np.cos(ang)))] = 1
         img = cv2.filter2D(img, -1, k / k.sum())
     shot, read = rng.uniform(0, 0.002), rng.uniform(0.001, 0.006)
-    img = img + rng.standard_normal(img.shape).astype(np.float32) * np.sqrt(shot * np.clip(img, 0, 1) + read * read)
+    z = rng.standard_normal(img.shape).astype(np.float32)
+    if noise_rng is not None:
+        z = noise_rng.standard_normal(img.shape).astype(np.float32)
+    img = img + z * np.sqrt(shot * np.clip(img, 0, 1) + read * read)
     out = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
     if rng.random() < 0.5:
         ok, enc = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(40, 96))])
@@ -208,11 +214,54 @@ def _camera(rng: np.random.Generator, img: np.ndarray, scene_gain: float) -> np.
     return out
 
 
-def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180.0) -> Scene:
-    """Render the scene with this seed at ``height``×``width``; disparities below ``max_disp``."""
+@dataclass
+class Motion:
+    """A sequence's camera and object motion per frame (drawn from the seed, apart from the
+    scene's own draws): sideways translation in baselines (a layer at disparity ``c`` moves
+    ``lateral·c`` px), yaw and pitch as uniform shifts (px), forward motion as a zoom of
+    ``1 + forward·c/width`` (disparity scaled alike), and one object's own velocity (px)."""
+
+    lateral: float
+    yaw: float
+    pitch: float
+    forward: float
+    mover: int  # the layer that moves on its own (-1: none)
+    velocity: tuple[float, float]
+
+    @staticmethod
+    def of(seed: int) -> "Motion":
+        r = np.random.default_rng([seed, 7919])
+        return Motion(
+            lateral=float(r.uniform(-0.25, 0.25)),
+            yaw=float(r.uniform(-4, 4)),
+            pitch=float(r.uniform(-1.5, 1.5)),
+            forward=float(r.uniform(-0.08, 0.15)),
+            mover=int(r.integers(1, 4)) if r.random() < 0.7 else -1,
+            velocity=(float(r.uniform(-6, 6)), float(r.uniform(-3, 3))),
+        )
+
+
+def _move(a: np.ndarray, scale: float, tx: float, ty: float, cx: float, cy: float, background: bool) -> np.ndarray:
+    """``a`` (a layer's array on the widened grid) zoomed by ``scale`` about ``(cx, cy)`` and
+    shifted by ``(tx, ty)``."""
+    import cv2
+
+    m = np.float32([[scale, 0, cx * (1 - scale) + tx], [0, scale, cy * (1 - scale) + ty]])
+    h, w = a.shape[:2]
+    if a.dtype == bool:  # a shape's mask: nothing enters from outside it (the background is whole)
+        border = cv2.BORDER_REFLECT if background else cv2.BORDER_CONSTANT
+        return cv2.warpAffine(a.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR, borderMode=border) > 0.5
+    return cv2.warpAffine(a, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180.0, frame: int = 0) -> Scene:
+    """Render the scene with this seed at ``height``×``width``; disparities below ``max_disp``.
+    ``frame > 0``: the same scene ``frame`` steps along its :class:`Motion` (frame 0 is the
+    still scene, bit for bit)."""
     import cv2
 
     rng = np.random.default_rng(seed)
+    motion = Motion.of(seed) if frame else None
     h, w = height, width
     near = min(float(np.exp(rng.uniform(np.log(0.025), np.log(0.25)))) * CAMERA_WIDTH, max_disp)
     far = rng.uniform(0.02, 0.35) * near
@@ -238,6 +287,15 @@ def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180
         tex = _texture(rng, h, wide, background)
         if rng.random() < 0.3:  # smooth shading attached to the surface (seen alike by both views)
             tex = tex * (0.6 + 0.4 * _value_noise(rng, h, wide, 2, first=0))[..., None]
+        if motion is not None:
+            scale = (1 + motion.forward * c / w) ** frame
+            tx = frame * (motion.lateral * c + motion.yaw)
+            ty = frame * motion.pitch
+            if layer == motion.mover:
+                tx, ty = tx + frame * motion.velocity[0], ty + frame * motion.velocity[1]
+            args = (scale, tx, ty, w / 2, h / 2, background)
+            d_wide = np.clip(_move(d_wide.astype(np.float32), *args) * scale, 0.0, max_disp)
+            mask, tex = _move(mask, *args), _move(tex.astype(np.float32), *args)
         d_l = d_wide[:, :w]
         vis = mask[:, :w] & (d_l > z_left)
         z_left[vis] = d_l[vis]
@@ -278,7 +336,8 @@ def render(seed: int, height: int = 128, width: int = 320, max_disp: float = 180
         m[1, 2] += rng.uniform(-1.0, 1.0)
         right = cv2.warpAffine(right, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     gain = rng.uniform(0.7, 1.2)
-    views = [_camera(rng, left, gain), _camera(rng, right, gain)]
+    fresh = np.random.default_rng([seed, 104729, frame]) if frame else None
+    views = [_camera(rng, left, gain, fresh), _camera(rng, right, gain, fresh)]
     if rng.random() < 0.35:  # a monochrome rig (as most depth cameras are): grey in all channels
         views = [np.repeat((v @ np.float32([0.299, 0.587, 0.114]) + 0.5).astype(np.uint8)[..., None], 3, 2) for v in views]
     return Scene(views[0], views[1], disp, occlusion)
@@ -331,6 +390,24 @@ def write_split(split: str, count: int, out: str, height: int, width: int) -> No
         Image.fromarray(s.right).save(os.path.join(d, "right.png"))
         write_pfm(os.path.join(d, "disp.pfm"), s.disparity)
         Image.fromarray((s.occlusion * 255).astype(np.uint8)).save(os.path.join(d, "occlusion.png"))
+
+
+def write_sequences(split: str, count: int, frames: int, out: str, height: int, width: int) -> None:
+    """Write ``count`` moving-camera sequences of ``frames`` frames, starting from the split's
+    first scenes, in the synthetic layout with names ``sSSS_fFF`` (sorted: sequence by
+    sequence, frame by frame), for ``dv eval --warm-start``."""
+    from PIL import Image
+
+    lo, _ = SPLITS[split]
+    for i in range(count):
+        for k in range(frames):
+            sc = render(lo + i, height, width, frame=k)
+            d = os.path.join(out, f"s{i:03d}_f{k:02d}")
+            os.makedirs(d, exist_ok=True)
+            Image.fromarray(sc.left).save(os.path.join(d, "left.png"))
+            Image.fromarray(sc.right).save(os.path.join(d, "right.png"))
+            write_pfm(os.path.join(d, "disp.pfm"), sc.disparity)
+            Image.fromarray((sc.occlusion * 255).astype(np.uint8)).save(os.path.join(d, "occlusion.png"))
 
 
 def colorize(disp: np.ndarray, max_disp: float) -> np.ndarray:
@@ -391,8 +468,12 @@ def main() -> None:
     p.add_argument("--contact-sheet", help="write a contact-sheet PNG instead of a split")
     p.add_argument("--pin", action="store_true", help="write models/splits/<split>.sha256 instead")
     p.add_argument("--check", action="store_true", help="check the split against its pinned hashes")
+    p.add_argument("--frames", type=int, default=0,
+                   help="write --count moving-camera sequences of this many frames instead (sSSS_fFF)")
     a = p.parse_args()
-    if a.contact_sheet:
+    if a.frames:
+        write_sequences(a.split, a.count, a.frames, a.out, a.height, a.width)
+    elif a.contact_sheet:
         contact_sheet(a.contact_sheet, a.split, a.count, a.height, a.width)
     elif a.pin:
         os.makedirs(SPLIT_HASHES, exist_ok=True)

@@ -39,6 +39,10 @@ pub struct EvalArgs {
     /// Evaluate at most this many frames (the first ones by name)
     #[arg(long, value_name = "N")]
     pub limit: Option<usize>,
+    /// Frames in name order are a video: start each from the previous one's answer where the
+    /// warm-start rule allows (DESIGN.md §1.8; sampler methods only)
+    #[arg(long)]
+    pub warm_start: bool,
     #[command(flatten)]
     pub model: ModelArgs,
 }
@@ -49,6 +53,8 @@ struct Scored {
     ms: f64,
     /// DDIM steps run (fewer than the method's under `--deadline-ms` / `--max-steps`).
     steps: usize,
+    /// How it started, under `--warm-start`.
+    start: Option<&'static str>,
 }
 
 /// One frame's result: its scores, time, steps run, disparity and ground truth.
@@ -56,6 +62,7 @@ struct Shot {
     metrics: Metrics,
     ms: f64,
     steps: usize,
+    start: Option<&'static str>,
     disparity: Map,
     gt: Map,
 }
@@ -66,9 +73,18 @@ struct MethodResult {
     steps: usize,
     frames: Vec<Scored>,
     failed: Vec<(String, String)>,
+    /// Frames per start under `--warm-start`.
+    starts: Option<serde_json::Value>,
 }
 
-fn one(p: &mut Pipeline, f: &Frame, method: &Method, model: &ModelArgs, maxdisp: f32) -> Result<Shot> {
+fn one(
+    p: &mut Pipeline,
+    f: &Frame,
+    method: &Method,
+    model: &ModelArgs,
+    warm: Option<&mut run::Warm>,
+    maxdisp: f32,
+) -> Result<Shot> {
     let left = io::read_rgb(&f.left)?;
     let right = io::read_rgb(&f.right)?;
     let gt = io::read_disparity(&f.gt)?;
@@ -81,8 +97,15 @@ fn one(p: &mut Pipeline, f: &Frame, method: &Method, model: &ModelArgs, maxdisp:
             left.height
         );
     }
-    let o = run::frame(p, &left, &right, method, model.seed, model.limit())?;
+    let (o, start) = match warm {
+        Some(w) => {
+            let (o, s) = w.frame(p, &left, &right, method, model.seed, model.limit())?;
+            (o, Some(run::start_name(s)))
+        }
+        None => (run::frame(p, &left, &right, method, model.seed, model.limit())?, None),
+    };
     Ok(Shot {
+        start,
         metrics: evaluate(&o.disparity, &gt.data, maxdisp)?,
         ms: o.timings.total.as_secs_f64() * 1e3,
         steps: o.steps_done,
@@ -177,14 +200,20 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
             steps: method.steps(),
             frames: Vec::new(),
             failed: Vec::new(),
+            starts: None,
+        };
+        let mut warm = match method {
+            Method::Sampler(..) if a.warm_start => Some(run::Warm::new(method)?),
+            _ => None,
         };
         for f in &frames {
             bar.set_message(format!("{} {}", method.name(), f.name));
-            match one(&mut p, f, method, &a.model, maxdisp) {
+            match one(&mut p, f, method, &a.model, warm.as_mut(), maxdisp) {
                 Ok(Shot {
                     metrics: m,
                     ms,
                     steps,
+                    start,
                     disparity: d,
                     gt,
                 }) => {
@@ -204,9 +233,13 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
                         metrics: m,
                         ms,
                         steps,
+                        start,
                     });
                 }
                 Err(e) => {
+                    if let Some(w) = &mut warm {
+                        w.reset();
+                    }
                     let msg = format!("{e:#}");
                     eprintln!("dv: {}: skipped: {msg}", f.name);
                     r.failed.push((f.name.clone(), msg));
@@ -227,6 +260,13 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
                 ));
             }
         }
+        r.starts = warm.as_ref().map(run::Warm::json);
+        if let (Some(w), false) = (&warm, a.json) {
+            let [warm, cold, cut, unsure] = w.counts;
+            say(format!(
+                "starts: {warm} warm, {cold} cold, {cut} at a scene cut, {unsure} after an unsure answer"
+            ));
+        }
         results.push(r);
     }
     bar.finish_and_clear();
@@ -240,12 +280,14 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
                     "method": r.method,
                     "mean": metrics_json(&mean.mean()),
                     "steps": r.steps,
+                    "starts": r.starts,
                     "mean_steps_done": mean_steps(&r.frames),
                     "frames": r.frames.iter().map(|s| {
                         let mut v = metrics_json(&s.metrics);
                         v["name"] = json!(s.name);
                         v["time_ms"] = json!(s.ms);
                         v["steps_done"] = json!(s.steps);
+                        v["start"] = json!(s.start);
                         v
                     }).collect::<Vec<_>>(),
                     "failed": r.failed.iter().map(|(n, e)| json!({"name": n, "error": e})).collect::<Vec<_>>(),

@@ -90,6 +90,10 @@ pub struct InferArgs {
     /// Print a JSON summary on stdout (per-frame latency, DDIM steps run, failures)
     #[arg(long)]
     pub json: bool,
+    /// Sequence mode: start each frame from the previous one's answer instead of the base
+    /// pass, unless the view cut to another scene or that answer was unsure (DESIGN.md §1.8)
+    #[arg(long)]
+    pub warm_start: bool,
     #[command(flatten)]
     pub colors: ColorArgs,
     #[command(flatten)]
@@ -298,6 +302,9 @@ pub fn read_pair(left: &Path, right: &Path) -> Result<(Rgb, Rgb)> {
 pub fn infer(a: InferArgs) -> Result<ExitCode> {
     if sequence::is_sequence(&a.left) || sequence::is_sequence(&a.right) {
         return sequence::infer(&a);
+    }
+    if a.warm_start {
+        bail!("--warm-start takes a sequence (folders or patterns), not one pair");
     }
     // Inputs and every output are checked before any graph work: a bad path fails in
     // milliseconds, and nothing is written unless the whole frame succeeds.

@@ -7,7 +7,8 @@ use anyhow::{bail, Context, Result};
 use dv_tract::bundle::{ablated_name, steps_name};
 use dv_tract::dv_core::config::{Config, Preset};
 use dv_tract::pipeline::{MAX_SIDE, MIN_SIDE};
-use dv_tract::{Bundle, Image, Limit, Options, Output, Pipeline, Precision};
+use dv_tract::warm::Start;
+use dv_tract::{Bundle, Image, Limit, Options, Output, Pipeline, Precision, WarmStart};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -331,6 +332,19 @@ impl ModelArgs {
 
 /// One frame with `method`, its schedule cut short by `limit`.
 pub fn frame(p: &mut Pipeline, left: &Rgb, right: &Rgb, method: &Method, seed: u64, limit: Limit) -> Result<Output> {
+    frame_from(p, left, right, method, seed, limit, None)
+}
+
+/// [`frame`], warm-started from `prior` (a disparity of the input's size) when given.
+pub fn frame_from(
+    p: &mut Pipeline,
+    left: &Rgb,
+    right: &Rgb,
+    method: &Method,
+    seed: u64,
+    limit: Limit,
+    prior: Option<&[f32]>,
+) -> Result<Output> {
     if AUTO_RETAIN.load(std::sync::atomic::Ordering::Relaxed) {
         crate::retain(p.retain_budget(left.width, left.height, AUTO_PEAK_MB << 20));
     }
@@ -338,7 +352,10 @@ pub fn frame(p: &mut Pipeline, left: &Rgb, right: &Rgb, method: &Method, seed: u
     let r = Image::new(right.width, right.height, &right.data);
     Ok(match method {
         Method::Base => p.run_base(&l, &r)?,
-        Method::Sampler(_, c) => p.run_limited(&l, &r, c, seed, limit)?,
+        Method::Sampler(_, c) => match prior {
+            Some(d) => p.run_warm(&l, &r, c, seed, limit, d)?,
+            None => p.run_limited(&l, &r, c, seed, limit)?,
+        },
     })
 }
 
@@ -362,5 +379,70 @@ pub fn say(bar: &ProgressBar, line: String) {
         println!("{line}");
     } else {
         bar.println(line);
+    }
+}
+
+/// `--warm-start` over a stream of frames (DESIGN.md §1.8): decides each frame's start and
+/// remembers the last good answer.
+pub struct Warm {
+    rule: WarmStart,
+    /// Frames started warm, cold, at a scene cut, after an unsure answer.
+    pub counts: [usize; 4],
+}
+
+impl Warm {
+    /// The default rule, or an error for a method without a base pass to save.
+    pub fn new(method: &Method) -> Result<Warm> {
+        if matches!(method, Method::Base) {
+            bail!("--warm-start needs a sampler method: the base pass is all of `base`");
+        }
+        Ok(Warm {
+            rule: WarmStart::new(),
+            counts: [0; 4],
+        })
+    }
+
+    /// One frame, started as the rule says; returns the output and how it started.
+    pub fn frame(
+        &mut self,
+        p: &mut Pipeline,
+        left: &Rgb,
+        right: &Rgb,
+        method: &Method,
+        seed: u64,
+        limit: Limit,
+    ) -> Result<(Output, Start)> {
+        let image = Image::new(left.width, left.height, &left.data);
+        let (start, prior) = self.rule.decide(&image);
+        let o = frame_from(p, left, right, method, seed, limit, prior);
+        self.counts[start as usize] += 1;
+        match &o {
+            Ok(o) => {
+                self.rule.record(&image, o);
+            }
+            Err(_) => self.rule.reset(),
+        }
+        Ok((o?, start))
+    }
+
+    /// Forgets the previous frame: the next starts cold (after a frame that failed early).
+    pub fn reset(&mut self) {
+        self.rule.reset();
+    }
+
+    /// The counts as JSON.
+    pub fn json(&self) -> serde_json::Value {
+        let [warm, cold, cut, unsure] = self.counts;
+        serde_json::json!({"warm": warm, "cold": cold, "scene_cut": cut, "unsure": unsure})
+    }
+}
+
+/// A start's name in reports.
+pub fn start_name(s: Start) -> &'static str {
+    match s {
+        Start::Warm => "warm",
+        Start::Cold => "cold",
+        Start::SceneCut => "scene-cut",
+        Start::Unsure => "unsure",
     }
 }

@@ -78,6 +78,8 @@ pub struct Pair {
 }
 
 /// The pairs of two folders or patterns: the `i`-th left image with the `i`-th right one.
+/// Each is named after its left image's stem, or, when stems repeat (`'seq/*/left.png'`), after
+/// its path below the images' common folder (`seq/s01/left.png` → `s01_left`).
 pub fn pairs(left: &Path, right: &Path) -> Result<Vec<Pair>> {
     if !(is_sequence(left) && is_sequence(right)) {
         bail!("LEFT and RIGHT must both be images, or both folders or patterns");
@@ -92,21 +94,43 @@ pub fn pairs(left: &Path, right: &Path) -> Result<Vec<Pair>> {
             r.len()
         );
     }
-    let mut names = HashSet::new();
-    l.into_iter()
-        .zip(r)
-        .map(|(left, right)| {
-            let name = left
-                .file_stem()
-                .and_then(|s| s.to_str())
-                .with_context(|| format!("{}: not a UTF-8 name", left.display()))?
-                .to_string();
-            if !names.insert(name.clone()) {
-                bail!("two left images are named `{name}`: their outputs would collide");
-            }
-            Ok(Pair { name, left, right })
-        })
-        .collect()
+    let stem = |p: &Path| -> Result<String> {
+        Ok(p.file_stem()
+            .and_then(|s| s.to_str())
+            .with_context(|| format!("{}: not a UTF-8 name", p.display()))?
+            .to_string())
+    };
+    let mut names = l.iter().map(|p| stem(p)).collect::<Result<Vec<_>>>()?;
+    if names.iter().collect::<HashSet<_>>().len() < names.len() {
+        let root = l
+            .iter()
+            .skip(1)
+            .fold(l[0].parent().unwrap_or(Path::new("")).to_path_buf(), |acc, p| {
+                acc.ancestors()
+                    .find(|a| p.starts_with(a))
+                    .unwrap_or(Path::new(""))
+                    .to_path_buf()
+            });
+        names = l
+            .iter()
+            .map(|p| {
+                let rel = p.strip_prefix(&root).unwrap_or(p).with_extension("");
+                let parts: Vec<_> = rel.iter().map(|c| c.to_string_lossy()).collect();
+                parts.join("_")
+            })
+            .collect();
+    }
+    let mut seen = HashSet::new();
+    for n in &names {
+        if !seen.insert(n) {
+            bail!("two left images are named `{n}`: their outputs would collide");
+        }
+    }
+    Ok(names
+        .into_iter()
+        .zip(l.into_iter().zip(r))
+        .map(|(name, (left, right))| Pair { name, left, right })
+        .collect())
 }
 
 /// A finished frame.
@@ -118,6 +142,8 @@ struct Record {
     plan_ms: f64,
     steps: usize,
     size: (usize, usize),
+    /// How it started, under `--warm-start`.
+    start: Option<&'static str>,
 }
 
 impl Record {
@@ -128,6 +154,7 @@ impl Record {
             plan_ms: o.timings.plan.as_secs_f64() * 1e3,
             steps: o.steps_done,
             size: (o.width, o.height),
+            start: None,
         }
     }
 }
@@ -153,7 +180,7 @@ fn summary(method: &Method, ok: &[Record], failed: &[(String, String)], wall_s: 
         "planning_ms": ok.iter().map(|r| r.plan_ms).sum::<f64>(),
         "per_frame": ok.iter().map(|r| json!({
             "name": r.name, "ms": r.ms, "plan_ms": r.plan_ms, "steps_done": r.steps,
-            "width": r.size.0, "height": r.size.1,
+            "width": r.size.0, "height": r.size.1, "start": r.start,
         })).collect::<Vec<_>>(),
     })
 }
@@ -220,6 +247,8 @@ struct Job<'a> {
     folders: &'a Folders,
     /// Calibrations resolved per frame size.
     calibs: HashMap<(usize, usize), Option<Calib>>,
+    /// The warm-start rule, under `--warm-start`.
+    warm: Option<run::Warm>,
 }
 
 impl Job<'_> {
@@ -235,14 +264,31 @@ impl Job<'_> {
     }
 
     /// Runs one decoded pair and writes its files (all or none).
-    fn frame(&self, p: &mut Pipeline, pair: &Pair, left: &Rgb, right: &Rgb, calib: Option<Calib>) -> Result<Record> {
+    fn frame(
+        &mut self,
+        p: &mut Pipeline,
+        pair: &Pair,
+        left: &Rgb,
+        right: &Rgb,
+        calib: Option<Calib>,
+    ) -> Result<Record> {
         let targets = self.folders.targets(&pair.name);
         let mut out = Outputs::new(&[&pair.left, &pair.right]);
         targets.check(&out, &[])?;
-        let o = run::frame(p, left, right, self.method, self.a.model.seed, self.a.model.limit())?;
+        let (seed, limit) = (self.a.model.seed, self.a.model.limit());
+        let (o, start) = match &mut self.warm {
+            Some(w) => {
+                let (o, start) = w.frame(p, left, right, self.method, seed, limit)?;
+                (o, Some(run::start_name(start)))
+            }
+            None => (run::frame(p, left, right, self.method, seed, limit)?, None),
+        };
         infer::stage_outputs(self.a, &targets, &mut out, left, &o, calib.as_ref())?;
         out.commit()?;
-        Ok(Record::of(&pair.name, &o))
+        Ok(Record {
+            start,
+            ..Record::of(&pair.name, &o)
+        })
     }
 }
 
@@ -252,19 +298,22 @@ pub fn infer(a: &InferArgs) -> Result<ExitCode> {
         bail!("--save-steps takes one pair, not a sequence");
     }
     let pairs = pairs(&a.left, &a.right)?;
+    let bundle = a.model.bundle()?;
+    let method = a.model.method(&bundle)?;
+    let warm = a.warm_start.then(|| run::Warm::new(&method)).transpose()?;
+    // Folders only once the command is known good; the first pair's outputs are checked
+    // before the graphs are planned, so a bad folder fails fast.
     let folders = Folders::new(a)?;
-    // The first pair's outputs are checked before the model loads: a bad folder fails fast.
     folders
         .targets(&pairs[0].name)
         .check(&Outputs::new(&[&pairs[0].left, &pairs[0].right]), &[])?;
-    let bundle = a.model.bundle()?;
-    let method = a.model.method(&bundle)?;
     let mut p = a.model.pipeline(bundle, false)?;
     let mut job = Job {
         a,
         method: &method,
         folders: &folders,
         calibs: HashMap::new(),
+        warm,
     };
     let bar = run::progress(pairs.len() as u64);
     let (mut ok, mut failed) = (Vec::new(), Vec::new());
@@ -293,12 +342,18 @@ pub fn infer(a: &InferArgs) -> Result<ExitCode> {
                 Ok(rec) => {
                     if !a.json {
                         let (w, h) = rec.size;
-                        let steps = format!("{}/{} steps", rec.steps, method.steps());
+                        let mut steps = format!("{}/{} steps", rec.steps, method.steps());
+                        if let Some(s) = rec.start {
+                            steps += &format!(", {s}");
+                        }
                         run::say(&bar, format!("{:<28} {w}x{h} {:>8.0} ms  {steps}", rec.name, rec.ms));
                     }
                     ok.push(rec);
                 }
                 Err(e) => {
+                    if let Some(w) = &mut job.warm {
+                        w.reset();
+                    }
                     let msg = format!("{e:#}");
                     bar.suspend(|| eprintln!("dv: {}: skipped: {msg}", pair.name));
                     failed.push((pair.name.clone(), msg));
@@ -310,7 +365,10 @@ pub fn infer(a: &InferArgs) -> Result<ExitCode> {
     })?;
     bar.finish_and_clear();
     let wall = t0.elapsed().as_secs_f64();
-    let doc = summary(&method, &ok, &failed, wall);
+    let mut doc = summary(&method, &ok, &failed, wall);
+    if let Some(w) = &job.warm {
+        doc["starts"] = w.json();
+    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&doc)?);
     }

@@ -5,7 +5,7 @@
 
 use crate::config::{Config, EpsFrom, Start};
 use crate::ddim::{EpsCoef, StepCoef};
-use crate::error::{Error, SampleError};
+use crate::error::{check_len, Error, SampleError};
 use crate::filter::TimeBias;
 use crate::grid::{Grid, Map, Pixels};
 use crate::noise::NoiseSource;
@@ -146,7 +146,7 @@ impl<'b, const L: usize> Sampler<'b, L> {
         noise: &mut N,
         ws: &mut Workspace<'_, L>,
     ) -> Result<(), SampleError<A::Error>> {
-        self.sample(volume, agg, noise, ws, false, &mut Unlimited, |_| {})
+        self.sample(volume, agg, noise, ws, false, None, &mut Unlimited, |_| {})
             .map(|_| ())
     }
 
@@ -162,7 +162,7 @@ impl<'b, const L: usize> Sampler<'b, L> {
         ws: &mut Workspace<'_, L>,
         budget: &mut B,
     ) -> Result<usize, SampleError<A::Error>> {
-        self.sample(volume, agg, noise, ws, false, budget, |_| {})
+        self.sample(volume, agg, noise, ws, false, None, budget, |_| {})
     }
 
     /// [`Sampler::run`], calling `observer` after every step (per-step disparities, the
@@ -175,8 +175,26 @@ impl<'b, const L: usize> Sampler<'b, L> {
         ws: &mut Workspace<'_, L>,
         observer: F,
     ) -> Result<(), SampleError<A::Error>> {
-        self.sample(volume, agg, noise, ws, true, &mut Unlimited, observer)
+        self.sample(volume, agg, noise, ws, true, None, &mut Unlimited, observer)
             .map(|_| ())
+    }
+
+    /// A warm start (DESIGN §1.8): [`Sampler::run_anytime`] with `prior` (a full-resolution
+    /// disparity of the grid's pixels, finite and ≥ 0, e.g. the previous video frame's) in
+    /// place of the base pass, as the start state and as `d_base` for renewal and integration.
+    /// No base pass runs, so the budget is first asked after step 1. A configuration that
+    /// does not use the base ignores `prior`. With the base pass's own map as `prior` the
+    /// result is [`Sampler::run_anytime`]'s, bit for bit.
+    pub fn run_warm<A: Aggregator, N: NoiseSource, B: Budget + ?Sized>(
+        &self,
+        volume: &VolumeView<'_>,
+        agg: &mut A,
+        noise: &mut N,
+        ws: &mut Workspace<'_, L>,
+        prior: &[f32],
+        budget: &mut B,
+    ) -> Result<usize, SampleError<A::Error>> {
+        self.sample(volume, agg, noise, ws, false, Some(prior), budget, |_| {})
     }
 
     /// [`Sampler::run_observed`] under a [`Budget`]; returns how many DDIM steps ran (see
@@ -190,7 +208,7 @@ impl<'b, const L: usize> Sampler<'b, L> {
         budget: &mut B,
         observer: F,
     ) -> Result<usize, SampleError<A::Error>> {
-        self.sample(volume, agg, noise, ws, true, budget, observer)
+        self.sample(volume, agg, noise, ws, true, None, budget, observer)
     }
 
     /// The reverse process (DESIGN §1.4); `every_step_full` regresses every step at every
@@ -204,6 +222,7 @@ impl<'b, const L: usize> Sampler<'b, L> {
         noise: &mut N,
         ws: &mut Workspace<'_, L>,
         every_step_full: bool,
+        prior: Option<&[f32]>,
         budget: &mut B,
         mut observer: F,
     ) -> Result<usize, SampleError<A::Error>> {
@@ -216,7 +235,7 @@ impl<'b, const L: usize> Sampler<'b, L> {
         let maxdisp = regress::maxdisp(L);
         // The start's reduction and renewal read the base at the cell centres; only
         // integration (and the observer's caller, through `base_disparity`) reads every pixel.
-        let base_pixels = if every_step_full || cfg.weights[0] != 0.0 {
+        let base_pixels = if every_step_full || cfg.weights[0] != 0.0 || prior.is_some() {
             Pixels::All
         } else {
             Pixels::Centres
@@ -224,7 +243,15 @@ impl<'b, const L: usize> Sampler<'b, L> {
         let nb = base_pixels.len(grid);
         // Set once the map is whole: a run that fails leaves no stale base behind.
         ws.base_full = false;
-        if has_base {
+        if let (true, Some(p)) = (has_base, prior) {
+            // A warm start (DESIGN §1.8): the given map stands for the base pass.
+            check_len("prior disparity", p.len(), ws.base.len())?;
+            if !p.iter().all(|d| d.is_finite() && *d >= 0.0) {
+                return Err(Error::NonFinite("prior disparity").into());
+            }
+            ws.base.copy_from_slice(p);
+            ws.base_full = true;
+        } else if has_base {
             agg.base(volume, ws.cost).map_err(SampleError::Aggregator)?;
             finite("base cost", ws.cost)?;
             if !budget.another(0) {
@@ -238,6 +265,8 @@ impl<'b, const L: usize> Sampler<'b, L> {
             // The base's uncertainty feeds nothing (renewal tests each step's own).
             agg.regress::<L>(ws.cost, grid, base_pixels, &mut ws.base[..nb], None)?;
             ws.base_full = base_pixels == Pixels::All;
+        }
+        if has_base {
             let base = Map::new("base disparity", &ws.base[..nb], base_pixels, grid)?;
             twohot::reduce(base, grid, maxdisp, ws.reduced_base)?;
             if ws.base_full {

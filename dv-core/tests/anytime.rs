@@ -1,5 +1,6 @@
 //! Anytime inference (DESIGN §1.7): a budget that cuts the schedule after `k` steps gives step
-//! `k` of the full run, bit for bit, and never changes a run it lets finish.
+//! `k` of the full run, bit for bit, and never changes a run it lets finish. Warm starts
+//! (DESIGN §1.8): the base pass's own map as the prior changes no bit; another prior is used.
 
 mod common;
 use common::Toy;
@@ -160,4 +161,51 @@ fn without_a_base_the_first_step_always_runs() {
     assert_eq!(done, 1);
     assert_eq!(d, steps[0].0);
     assert!(b.is_none(), "no base pass ran");
+}
+
+fn warm(
+    frame: &Frame,
+    config: &Config,
+    prior: &[f32],
+) -> Result<(Vec<f32>, usize, usize), dv_core::SampleError<&'static str>> {
+    let mut slab = vec![0.0; Workspace::<L>::len(frame.grid, config)];
+    let mut ws = Workspace::<L>::new(frame.grid, config, &mut slab).unwrap();
+    let mut toy = frame.toy();
+    let done = frame.sampler(config).run_warm(
+        &frame.view(),
+        &mut toy,
+        &mut Pcg32::new(3),
+        &mut ws,
+        prior,
+        &mut MaxSteps(usize::MAX),
+    )?;
+    Ok((ws.disparity().to_vec(), done, toy.calls))
+}
+
+#[test]
+fn a_warm_start_from_the_base_map_is_the_cold_run_without_its_base_pass() {
+    let frame = Frame::new();
+    for (name, config) in configs() {
+        let (_, base, full) = observed(&frame, &config);
+        let (d, done, calls) = warm(&frame, &config, &base).unwrap();
+        assert_eq!(done, config.steps, "{name}");
+        assert_eq!(calls, config.steps, "{name}: no base pass ran");
+        assert_eq!(d, full, "{name}: the base's own map as prior changes no bit");
+        // Another prior (the base shifted by 2 px) gives another answer.
+        let shifted: Vec<f32> = base.iter().map(|v| v + 2.0).collect();
+        let (d2, _, _) = warm(&frame, &config, &shifted).unwrap();
+        assert_ne!(d2, full, "{name}: the prior is used");
+    }
+}
+
+#[test]
+fn a_bad_prior_is_refused() {
+    let frame = Frame::new();
+    let config = Preset::AcvnetSceneflow.config();
+    let n = frame.grid.pixels();
+    assert!(warm(&frame, &config, &vec![1.0; n - 1]).is_err(), "wrong length");
+    let mut nan = vec![1.0; n];
+    nan[5] = f32::NAN;
+    assert!(warm(&frame, &config, &nan).is_err(), "not finite");
+    assert!(warm(&frame, &config, &vec![-1.0; n]).is_err(), "negative");
 }

@@ -24,6 +24,7 @@ pub mod convert;
 pub mod error;
 pub mod graph;
 pub mod pipeline;
+pub mod warm;
 
 pub use bundle::{Bundle, Manifest, LEVELS};
 #[cfg(feature = "onnx")]
@@ -32,3 +33,4 @@ pub use dv_core;
 pub use error::{Error, Result};
 pub use graph::Precision;
 pub use pipeline::{Image, Limit, Options, Output, Pipeline, Step, Timings};
+pub use warm::WarmStart;

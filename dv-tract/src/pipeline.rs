@@ -1340,6 +1340,47 @@ impl Pipeline {
         noise: &mut N,
         limit: Limit,
     ) -> Result<Output> {
+        self.sample(left, right, config, noise, limit, None)
+    }
+
+    /// A warm start (DESIGN §1.8): [`Pipeline::run_limited`] with `prior`, a disparity of the
+    /// input's size (e.g. the previous video frame's [`Output::disparity`]), standing for the
+    /// base pass (see [`dv_core::Sampler::run_warm`]; [`crate::WarmStart`] decides when).
+    pub fn run_warm(
+        &mut self,
+        left: &Image<'_>,
+        right: &Image<'_>,
+        config: &Config,
+        seed: u64,
+        limit: Limit,
+        prior: &[f32],
+    ) -> Result<Output> {
+        if prior.len() != left.width * left.height {
+            return Err(Error::Input(format!(
+                "the warm-start disparity has {} values, {} expected for {}x{}",
+                prior.len(),
+                left.width * left.height,
+                left.width,
+                left.height
+            )));
+        }
+        let mut noise = BandedNoise {
+            rng: Pcg32::new(seed),
+            threads: self.options.threads,
+        };
+        self.sample(left, right, config, &mut noise, limit, Some(prior))
+    }
+
+    /// One sampled frame: under `limit`, from `prior` (input size) when given.
+    fn sample<N: NoiseSource>(
+        &mut self,
+        left: &Image<'_>,
+        right: &Image<'_>,
+        config: &Config,
+        noise: &mut N,
+        limit: Limit,
+        prior: Option<&[f32]>,
+    ) -> Result<Output> {
         let t_start = Instant::now();
         config.validate()?; // before any graph work
         let mut timings = Timings::default();
@@ -1374,7 +1415,11 @@ impl Pipeline {
                 &mut deadline
             }
         };
-        let ran = if keep {
+        // The prior padded as the images are (last column and row repeated).
+        let padded = prior.map(|p| pad(p, f.crop, (f.pw, f.ph)));
+        let ran = if let Some(p) = &padded {
+            sampler.run_warm(&view, &mut graphs, noise, &mut ws, p, budget)
+        } else if keep {
             sampler.run_observed_anytime(&view, &mut graphs, noise, &mut ws, budget, |r| {
                 if observed.is_ok() {
                     match dv_core::filter::mean_entropy(r.filter, LEVELS) {
@@ -1443,6 +1488,17 @@ pub struct Step {
     pub grid: (usize, usize),
     /// Mean over cells of the filter's entropy in nats ([`dv_core::filter::mean_entropy`]).
     pub entropy: f32,
+}
+
+/// `map` (`w0 × h0`) padded to `pw × ph` by repeating its last column and row.
+fn pad(map: &[f32], (w0, h0): (usize, usize), (pw, ph): (usize, usize)) -> Vec<f32> {
+    let mut out = Vec::with_capacity(pw * ph);
+    for y in 0..ph {
+        let row = &map[y.min(h0 - 1) * w0..][..w0];
+        out.extend_from_slice(row);
+        out.extend(std::iter::repeat_n(row[w0 - 1], pw - w0));
+    }
+    out
 }
 
 /// A frame up to its cost volume.

@@ -234,3 +234,67 @@ fn bad_sequences_fail_cleanly() {
         "cannot be used with",
     );
 }
+
+#[test]
+fn warm_start_reports_each_frames_start_and_cold_starts_at_a_scene_cut() {
+    let t = tempfile::tempdir().unwrap();
+    // Three unrelated scenes: the first is cold, the others are cuts (or follow an unsure answer).
+    let (ld, rd) = sequence(t.path(), 3, false);
+    let out = t.path().join("out");
+    let o = ok(&["infer", s(&ld), s(&rd), "-o", s(&out), "--warm-start", "--json"]);
+    let doc: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(doc["starts"]["warm"], 0, "{doc}");
+    assert_eq!(doc["starts"]["cold"], 1, "{doc}");
+    let later: Vec<_> = doc["per_frame"].as_array().unwrap()[1..]
+        .iter()
+        .map(|f| f["start"].clone())
+        .collect();
+    assert!(later.iter().all(|s| s == "scene-cut" || s == "unsure"), "{later:?}");
+    // One scene three times: never a cut.
+    let same = t.path().join("same");
+    let (l, r, _) = frame(0);
+    for side in ["l", "r"] {
+        std::fs::create_dir_all(same.join(side)).unwrap();
+        for k in 0..3 {
+            std::fs::copy(
+                if side == "l" { &l } else { &r },
+                same.join(side).join(format!("{k}.png")),
+            )
+            .unwrap();
+        }
+    }
+    let o = ok(&[
+        "infer",
+        s(&same.join("l")),
+        s(&same.join("r")),
+        "-o",
+        s(&t.path().join("o2")),
+        "--warm-start",
+        "--json",
+    ]);
+    let doc: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(doc["starts"]["scene_cut"], 0, "{doc}");
+    assert_eq!(doc["per_frame"].as_array().unwrap().len(), 3);
+    // Where it makes no sense, it is refused.
+    let one = t.path().join("one.pfm");
+    bad(
+        &["infer", s(&l), s(&r), "-o", s(&one), "--warm-start"],
+        &one,
+        "takes a sequence",
+    );
+    let never = t.path().join("never");
+    bad(
+        &[
+            "infer",
+            s(&ld),
+            s(&rd),
+            "-o",
+            s(&never),
+            "--warm-start",
+            "--preset",
+            "base",
+        ],
+        &never,
+        "needs a sampler",
+    );
+}
