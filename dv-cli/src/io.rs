@@ -239,14 +239,64 @@ fn extension(path: &Path) -> Option<String> {
     path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase)
 }
 
-/// A temporary file in `dir`, named `.dv-*` (recognisable if a killed run leaves one), created
-/// with mode `0666` less the umask, as any tool's output is (not the `0600` of a private temp).
+/// Staged temporaries not yet renamed into place. The signal handler ([`on_signal_remove_staged`])
+/// takes this lock, so a commit in progress finishes before it: a frame's outputs are all
+/// written or none.
+static STAGED: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+fn staged() -> std::sync::MutexGuard<'static, Vec<PathBuf>> {
+    STAGED.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// On SIGINT, SIGTERM or SIGHUP: removes every staged temporary and exits with status 130.
+pub fn on_signal_remove_staged() {
+    // A handler that cannot be installed (one already is) leaves the default behaviour.
+    let _ = ctrlc::set_handler(|| {
+        let v = staged();
+        for p in v.iter() {
+            let _ = std::fs::remove_file(p);
+        }
+        eprintln!("dv: interrupted: no output written");
+        std::process::exit(130);
+    });
+}
+
+/// The temporaries' prefix: `.dv-<pid>-`, so a later run knows whether their writer still lives.
+fn staging_prefix() -> String {
+    format!(".dv-{}-", std::process::id())
+}
+
+/// A temporary file in `dir`, named `.dv-<pid>-*` (recognisable if a killed run leaves one),
+/// created with mode `0666` less the umask, as any tool's output is (not the `0600` of a
+/// private temp).
 fn staging_file(dir: &Path) -> std::io::Result<tempfile::NamedTempFile> {
     let mut b = tempfile::Builder::new();
-    b.prefix(".dv-");
+    let prefix = staging_prefix();
+    b.prefix(&prefix);
     #[cfg(unix)]
     b.permissions(std::os::unix::fs::PermissionsExt::from_mode(0o666));
     b.tempfile_in(dir)
+}
+
+/// Removes temporaries in `dir` that a killed run left (`.dv-<pid>-*` whose process is gone).
+/// Only where `/proc` tells which processes live.
+fn sweep_stale(dir: &Path) {
+    if !Path::new("/proc/self").exists() {
+        return;
+    }
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(rest) = name.to_str().and_then(|n| n.strip_prefix(".dv-")) else {
+            continue;
+        };
+        let Some(pid) = rest.split('-').next().and_then(|p| p.parse::<u32>().ok()) else {
+            continue;
+        };
+        if !Path::new(&format!("/proc/{pid}")).exists() && e.file_type().is_ok_and(|t| t.is_file()) {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
 }
 
 /// Outputs of one command, checked before any work and written atomically at the end.
@@ -283,10 +333,21 @@ impl Outputs {
         if path.is_dir() {
             bail!("{}: is a directory", path.display());
         }
+        match std::fs::symlink_metadata(path) {
+            Ok(m) if m.file_type().is_symlink() && !path.exists() => {
+                bail!("{}: is a dangling symbolic link", path.display());
+            }
+            // A device, a pipe or a socket would be replaced by the rename, not written.
+            Ok(_) if path.exists() && !path.is_file() => {
+                bail!("{}: is not a regular file", path.display());
+            }
+            _ => {}
+        }
         let dir = parent(path);
         if !dir.is_dir() {
             bail!("{}: folder {} does not exist", path.display(), dir.display());
         }
+        sweep_stale(dir);
         // Probe writability now rather than after a long run.
         staging_file(dir).with_context(|| format!("{}: folder is not writable", path.display()))?;
         Ok(())
@@ -294,7 +355,14 @@ impl Outputs {
 
     /// Stages `bytes` for `path` in a temporary file next to it.
     pub fn stage(&mut self, path: &Path, bytes: &[u8]) -> Result<()> {
-        let mut tmp = staging_file(parent(path)).with_context(|| format!("cannot write next to {}", path.display()))?;
+        // A symbolic link is written through: its target is replaced, not the link.
+        let path = &std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
+        let mut tmp = {
+            let mut v = staged();
+            let tmp = staging_file(parent(path)).with_context(|| format!("cannot write next to {}", path.display()))?;
+            v.push(tmp.path().to_path_buf());
+            tmp
+        };
         tmp.write_all(bytes)
             .and_then(|_| tmp.flush())
             .with_context(|| format!("cannot write {}", path.display()))?;
@@ -303,12 +371,28 @@ impl Outputs {
     }
 
     /// Renames every staged file into place (temporary files vanish if anything failed before).
-    pub fn commit(self) -> Result<()> {
-        for (path, tmp) in self.pending {
+    pub fn commit(mut self) -> Result<()> {
+        let mut v = staged();
+        for (path, tmp) in std::mem::take(&mut self.pending) {
+            let t = tmp.path().to_path_buf();
+            v.retain(|p| *p != t);
             tmp.persist(&path)
                 .map_err(|e| anyhow!("cannot write {}: {}", path.display(), e.error))?;
         }
         Ok(())
+    }
+}
+
+impl Drop for Outputs {
+    /// Uncommitted temporaries delete themselves; they leave the registry too.
+    fn drop(&mut self) {
+        if self.pending.is_empty() {
+            return;
+        }
+        let mut v = staged();
+        for (_, tmp) in &self.pending {
+            v.retain(|p| p != tmp.path());
+        }
     }
 }
 
