@@ -381,33 +381,29 @@ def read_pfm(path: str) -> np.ndarray:
 def write_split(split: str, count: int, out: str, height: int, width: int) -> None:
     """Write ``count`` scenes of a split in the layout ``dv eval --format synthetic`` reads:
     ``NNNN/left.png``, ``NNNN/right.png``, ``NNNN/disp.pfm``, ``NNNN/occlusion.png``."""
+    for i, s in enumerate(scenes(split, count, height, width)):
+        _write_scene(os.path.join(out, f"{i:04d}"), s)
+
+
+def _write_scene(d: str, s: Scene) -> None:
+    """One scene's four files in folder ``d`` (created)."""
     from PIL import Image
 
-    for i, s in enumerate(scenes(split, count, height, width)):
-        d = os.path.join(out, f"{i:04d}")
-        os.makedirs(d, exist_ok=True)
-        Image.fromarray(s.left).save(os.path.join(d, "left.png"))
-        Image.fromarray(s.right).save(os.path.join(d, "right.png"))
-        write_pfm(os.path.join(d, "disp.pfm"), s.disparity)
-        Image.fromarray((s.occlusion * 255).astype(np.uint8)).save(os.path.join(d, "occlusion.png"))
+    os.makedirs(d, exist_ok=True)
+    Image.fromarray(s.left).save(os.path.join(d, "left.png"))
+    Image.fromarray(s.right).save(os.path.join(d, "right.png"))
+    write_pfm(os.path.join(d, "disp.pfm"), s.disparity)
+    Image.fromarray((s.occlusion * 255).astype(np.uint8)).save(os.path.join(d, "occlusion.png"))
 
 
 def write_sequences(split: str, count: int, frames: int, out: str, height: int, width: int) -> None:
     """Write ``count`` moving-camera sequences of ``frames`` frames, starting from the split's
     first scenes, in the synthetic layout with names ``sSSS_fFF`` (sorted: sequence by
     sequence, frame by frame), for ``dv eval --warm-start``."""
-    from PIL import Image
-
     lo, _ = SPLITS[split]
     for i in range(count):
         for k in range(frames):
-            sc = render(lo + i, height, width, frame=k)
-            d = os.path.join(out, f"s{i:03d}_f{k:02d}")
-            os.makedirs(d, exist_ok=True)
-            Image.fromarray(sc.left).save(os.path.join(d, "left.png"))
-            Image.fromarray(sc.right).save(os.path.join(d, "right.png"))
-            write_pfm(os.path.join(d, "disp.pfm"), sc.disparity)
-            Image.fromarray((sc.occlusion * 255).astype(np.uint8)).save(os.path.join(d, "occlusion.png"))
+            _write_scene(os.path.join(out, f"s{i:03d}_f{k:02d}"), render(lo + i, height, width, frame=k))
 
 
 def colorize(disp: np.ndarray, max_disp: float) -> np.ndarray:

@@ -239,7 +239,7 @@ fn extension(path: &Path) -> Option<String> {
     path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase)
 }
 
-/// Staged temporaries not yet renamed into place. The signal handler ([`on_signal_remove_staged`])
+/// Staged temporaries not yet renamed into place. The signal cleanup ([`remove_staged`])
 /// takes this lock, so a commit in progress finishes before it: a frame's outputs are all
 /// written or none.
 static STAGED: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
@@ -248,17 +248,14 @@ fn staged() -> std::sync::MutexGuard<'static, Vec<PathBuf>> {
     STAGED.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
-/// On SIGINT, SIGTERM or SIGHUP: removes every staged temporary and exits with status 130.
-pub fn on_signal_remove_staged() {
-    // A handler that cannot be installed (one already is) leaves the default behaviour.
-    let _ = ctrlc::set_handler(|| {
-        let v = staged();
-        for p in v.iter() {
-            let _ = std::fs::remove_file(p);
-        }
-        eprintln!("dv: interrupted: no output written");
-        std::process::exit(130);
-    });
+/// Removes every staged temporary (run on SIGINT, SIGTERM or SIGHUP before the process exits
+/// with 130, `signals.rs`).
+pub fn remove_staged() {
+    let v = staged();
+    for p in v.iter() {
+        let _ = std::fs::remove_file(p);
+    }
+    eprintln!("dv: interrupted: no output written");
 }
 
 /// The temporaries' prefix: `.dv-<pid>-`, so a later run knows whether their writer still lives.

@@ -11,6 +11,8 @@ mod metric;
 mod model;
 mod run;
 mod sequence;
+#[cfg(unix)]
+mod signals;
 
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use std::process::ExitCode;
@@ -103,7 +105,8 @@ fn quiet_on_broken_pipe() {
 
 fn main() -> ExitCode {
     quiet_on_broken_pipe();
-    io::on_signal_remove_staged();
+    #[cfg(unix)]
+    signals::on_termination(io::remove_staged);
     let matches = Cli::command().get_matches();
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     let result = match cli.command {

@@ -1213,6 +1213,14 @@ impl Pipeline {
         }
     }
 
+    /// The seeded PCG32 noise, banded over the pipeline's threads.
+    fn noise(&self, seed: u64) -> BandedNoise {
+        BandedNoise {
+            rng: Pcg32::new(seed),
+            threads: self.options.threads,
+        }
+    }
+
     /// One frame with the seeded PCG32 noise.
     pub fn run(&mut self, left: &Image<'_>, right: &Image<'_>, config: &Config, seed: u64) -> Result<Output> {
         self.run_limited(left, right, config, seed, Limit::Full)
@@ -1228,10 +1236,7 @@ impl Pipeline {
         seed: u64,
         limit: Limit,
     ) -> Result<Output> {
-        let mut noise = BandedNoise {
-            rng: Pcg32::new(seed),
-            threads: self.options.threads,
-        };
+        let mut noise = self.noise(seed);
         self.run_with_noise_limited(left, right, config, &mut noise, limit)
     }
 
@@ -1364,10 +1369,7 @@ impl Pipeline {
                 left.height
             )));
         }
-        let mut noise = BandedNoise {
-            rng: Pcg32::new(seed),
-            threads: self.options.threads,
-        };
+        let mut noise = self.noise(seed);
         self.sample(left, right, config, &mut noise, limit, Some(prior))
     }
 
