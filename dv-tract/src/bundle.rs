@@ -17,6 +17,9 @@ pub const LEVELS: usize = 48;
 /// The largest bundle file accepted (graphs of a Pi-class model are a few MB).
 const MAX_FILE_BYTES: u64 = 512 << 20;
 
+/// How many times its size a gzip bundle may inflate to (its graphs compress ~1.1–3×).
+const MAX_INFLATION: u64 = 20;
+
 /// Input normalisation: RGB, `x/255`, then `(x − mean)/std`.
 #[derive(Debug, Clone, Deserialize)]
 pub struct Normalisation {
@@ -233,10 +236,19 @@ impl Bundle {
     pub fn from_bytes(bytes: &[u8]) -> Result<Bundle> {
         let mut plain = Vec::new();
         let data: &[u8] = if bytes.starts_with(&[0x1f, 0x8b]) {
+            // A bundle's graphs compress by a few times at most: a stream that inflates far
+            // beyond that is a decompression bomb, refused once it passes the cap (so at most
+            // the cap is ever allocated).
+            let cap = (MAX_INFLATION * bytes.len() as u64 + (1 << 20)).min(4 * MAX_FILE_BYTES);
             flate2::read::GzDecoder::new(bytes)
-                .take(4 * MAX_FILE_BYTES)
+                .take(cap + 1)
                 .read_to_end(&mut plain)
                 .map_err(|e| Error::Archive(format!("bad gzip stream: {e}")))?;
+            if plain.len() as u64 > cap {
+                return Err(Error::Archive(format!(
+                    "the archive inflates past {MAX_INFLATION} times its size: refused as a decompression bomb"
+                )));
+            }
             &plain
         } else {
             bytes
@@ -256,16 +268,31 @@ impl Bundle {
             .map_err(|e| Error::Archive(format!("not a tar archive: {}", printable(&e))))?;
         for entry in entries {
             let mut entry = entry.map_err(|e| Error::Archive(format!("corrupt tar entry: {}", printable(&e))))?;
-            if !entry.header().entry_type().is_file() {
-                continue;
-            }
             let path = entry
                 .path()
-                .map_err(|e| Error::Archive(format!("bad entry name: {}", printable(&e))))?;
+                .map_err(|e| Error::Archive(format!("bad entry name: {}", printable(&e))))?
+                .into_owned();
+            let shown = printable(&path.display());
+            // Archives are untrusted: nothing that could point outside the bundle passes.
+            if path.is_absolute() || path.components().any(|c| matches!(c, std::path::Component::ParentDir)) {
+                return Err(Error::Archive(format!("entry `{shown}` points outside the bundle")));
+            }
+            let kind = entry.header().entry_type();
+            if kind.is_symlink() || kind.is_hard_link() {
+                return Err(Error::Archive(format!(
+                    "entry `{shown}` is a link: bundles hold files only"
+                )));
+            }
+            if !kind.is_file() {
+                continue; // folders
+            }
             // Bundles are flat; an archive of the folder puts files under one directory.
             let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
                 continue;
             };
+            if files.contains_key(&name) {
+                return Err(Error::Archive(format!("`{name}` appears twice in the archive")));
+            }
             if entry.size() > MAX_FILE_BYTES {
                 return Err(Error::Archive(format!("`{name}` is too large for a bundle file")));
             }

@@ -350,3 +350,66 @@ fn default_renewal_integration_and_steps_shape_the_default_config() {
         );
     }
 }
+
+/// A tar of the shipped bundle's files plus one raw entry (`name`, `kind`, `data`): the
+/// header is written by hand, so names the tar crate itself refuses (`..`) can be made.
+fn tar_with(name: &str, kind: tar::EntryType, data: &[u8], link: Option<&str>) -> Vec<u8> {
+    let mut ar = tar::Builder::new(Vec::new());
+    for (n, bytes) in files() {
+        let mut h = tar::Header::new_gnu();
+        h.set_size(bytes.len() as u64);
+        h.set_mode(0o644);
+        ar.append_data(&mut h, n, bytes.as_slice()).unwrap();
+    }
+    let mut h = tar::Header::new_gnu();
+    h.as_old_mut().name[..name.len()].copy_from_slice(name.as_bytes());
+    h.set_entry_type(kind);
+    h.set_size(data.len() as u64);
+    h.set_mode(0o644);
+    if let Some(l) = link {
+        h.as_old_mut().linkname[..l.len()].copy_from_slice(l.as_bytes());
+    }
+    h.set_cksum();
+    ar.append(&h, data).unwrap();
+    ar.into_inner().unwrap()
+}
+
+fn archive_error(bytes: &[u8]) -> String {
+    match Bundle::from_bytes(bytes) {
+        Err(Error::Archive(m)) => m,
+        other => panic!("expected an archive error, got {other:?}"),
+    }
+}
+
+#[test]
+fn untrusted_archives_are_refused() {
+    use tar::EntryType::{Link, Regular, Symlink};
+    let good = tar_with("notes.txt", Regular, b"fine", None);
+    assert!(Bundle::from_bytes(&good).is_ok(), "an extra plain file is harmless");
+    for (name, kind, link, expect) in [
+        ("../model.toml", Regular, None, "points outside"),
+        ("/etc/model.toml", Regular, None, "points outside"),
+        ("sub/../../x", Regular, None, "points outside"),
+        ("model.toml", Regular, None, "appears twice"),
+        ("evil", Symlink, Some("/etc/passwd"), "is a link"),
+        ("hard", Link, Some("model.toml"), "is a link"),
+    ] {
+        let m = archive_error(&tar_with(name, kind, b"x", link));
+        assert!(m.contains(expect), "{name}: {m}");
+    }
+    // A decompression bomb: 256 MB of zeros in a ~250 kB gzip stream, refused at the cap
+    // (20 times its size plus 1 MB) instead of inflating it all.
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    let zeros = vec![0u8; 1 << 20];
+    for _ in 0..256 {
+        std::io::Write::write_all(&mut gz, &zeros).unwrap();
+    }
+    let bomb = gz.finish().unwrap();
+    assert!(bomb.len() < 1 << 20, "{} bytes", bomb.len());
+    let m = archive_error(&bomb);
+    assert!(m.contains("decompression bomb"), "{m}");
+    // The shipped bundle as a gzip archive inflates by far less than the cap.
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    std::io::Write::write_all(&mut gz, &good).unwrap();
+    assert!(Bundle::from_bytes(&gz.finish().unwrap()).is_ok());
+}
