@@ -16,8 +16,14 @@ fn spawn(args: &[&str]) -> Child {
         .expect("spawn dv")
 }
 
-/// Sends `signal` (a `kill` name) to `child` once it has run for `after`.
+/// Sends `signal` (a `kill` name) to `child` once it has run for `after` past installing its
+/// handler (its signal watcher thread is up: two threads in `/proc`).
 fn signal(child: &Child, signal: &str, after: Duration) {
+    let tasks = format!("/proc/{}/task", child.id());
+    let t0 = Instant::now();
+    while std::fs::read_dir(&tasks).map_or(0, |d| d.count()) < 2 && t0.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
     std::thread::sleep(after);
     let ok = Command::new("sh")
         .args(["-c", &format!("kill -{signal} {}", child.id())])
