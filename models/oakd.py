@@ -20,6 +20,7 @@ Without ground truth, two proxies measure a disparity map ``d`` of the left view
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 
@@ -104,14 +105,16 @@ def methods(ckpt: str | None, names: list[str]) -> dict:
     return out
 
 
-def evaluate(runs: dict, pairs: tuple[str, ...], cache: str | None = None) -> dict:
-    """``{method: {pair: proxies} | {"mean": ...}}``; maps are cached as ``.npy`` under ``cache``."""
+def evaluate(runs: dict, pairs: tuple[str, ...], cache: str | None = None, tag: str = "") -> dict:
+    """``{method: {pair: proxies} | {"mean": ...}}``; maps are cached as ``.npz`` under ``cache``,
+    our methods' under their checkpoint's ``tag`` too (another checkpoint never reads them)."""
     res: dict = {}
     for name, run in runs.items():
         rows = {}
         for p in pairs:
             left, right = load(p)
-            path = cache and os.path.join(cache, f"{name}-{p}.npz")
+            key = name if name in ("sgbm", "psmnet") or not tag else f"{name}@{tag}"
+            path = cache and os.path.join(cache, f"{key}-{p}.npz")
             if path and os.path.exists(path):
                 z = np.load(path)
                 dl, dr = z["left"], z["right"]
@@ -173,7 +176,9 @@ def main() -> None:
     runs = methods(a.ckpt, sorted(set(names + (["sgbm", a.ours] if a.picture else []))))
     if a.picture:
         picture(a.picture, runs, a.ours, tuple(a.picture_pairs.split(",")))
-    res = evaluate({n: runs[n] for n in names}, tuple(a.pairs.split(",")), a.cache)
+    with open(a.ckpt, "rb") as f:
+        tag = hashlib.sha256(f.read()).hexdigest()[:12]
+    res = evaluate({n: runs[n] for n in names}, tuple(a.pairs.split(",")), a.cache, tag)
     print(table(res))
     if a.json:
         with open(a.json, "w") as f:
