@@ -104,10 +104,18 @@ pub fn read_ply(p: &Path) -> Vec<([f32; 3], [u8; 3])> {
         .collect()
 }
 
-/// Runs a bad command line: it must fail with a clear one-line message, no panic, and leave
-/// `out` unwritten.
+/// Runs a bad command line: it must fail with a clear one-line message, no panic, leave `out`
+/// unwritten and every file it names (the inputs) as it was.
 pub fn bad(args: &[&str], out: &Path, expect: &str) {
+    let named: Vec<(&str, Vec<u8>)> = args
+        .iter()
+        .filter(|a| Path::new(a).is_file())
+        .map(|a| (*a, std::fs::read(a).expect("read an input")))
+        .collect();
     let o = dv(args);
+    for (path, before) in &named {
+        assert!(std::fs::read(path).ok().as_ref() == Some(before), "dv {args:?} changed {path}");
+    }
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "dv {args:?} succeeded");
     assert!(!err.contains("panicked"), "dv {args:?} panicked:\n{err}");
