@@ -114,7 +114,10 @@ pub fn bad(args: &[&str], out: &Path, expect: &str) {
         .collect();
     let o = dv(args);
     for (path, before) in &named {
-        assert!(std::fs::read(path).ok().as_ref() == Some(before), "dv {args:?} changed {path}");
+        assert!(
+            std::fs::read(path).ok().as_ref() == Some(before),
+            "dv {args:?} changed {path}"
+        );
     }
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "dv {args:?} succeeded");
