@@ -72,7 +72,7 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Disparity for one rectified pair.
+    /// Disparity for a rectified pair, or for a sequence of them (two folders or patterns).
     Infer(Box<infer::InferArgs>),
     /// Run the built-in model on the built-in synthetic sample and score it.
     Demo(infer::DemoArgs),
