@@ -277,7 +277,16 @@ fn staging_file(dir: &Path) -> std::io::Result<tempfile::NamedTempFile> {
 
 /// Removes temporaries in `dir` that a killed run left (`.dv-<pid>-*` whose process is gone).
 /// Only where `/proc` tells which processes live.
+/// Once per folder and process: a sequence checks its folders every frame.
 fn sweep_stale(dir: &Path) {
+    static SWEPT: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+    {
+        let mut swept = SWEPT.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if swept.iter().any(|d| d == dir) {
+            return;
+        }
+        swept.push(dir.to_path_buf());
+    }
     if !Path::new("/proc/self").exists() {
         return;
     }

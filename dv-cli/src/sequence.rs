@@ -166,9 +166,24 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 }
 
 /// The run's JSON summary.
-fn summary(method: &Method, ok: &[Record], failed: &[(String, String)], wall_s: f64) -> serde_json::Value {
+/// Per-frame latency of the finished frames (ms): median, p95, max.
+fn latency(ok: &[Record]) -> [f64; 3] {
     let mut ms: Vec<f64> = ok.iter().map(|r| r.ms).collect();
     ms.sort_by(f64::total_cmp);
+    [
+        percentile(&ms, 0.5),
+        percentile(&ms, 0.95),
+        ms.last().copied().unwrap_or(f64::NAN),
+    ]
+}
+
+/// Planning time of the run (ms; a frame of a new size plans).
+fn planning(ok: &[Record]) -> f64 {
+    ok.iter().map(|r| r.plan_ms).sum()
+}
+
+fn summary(method: &Method, ok: &[Record], failed: &[(String, String)], wall_s: f64) -> serde_json::Value {
+    let [median, p95, max] = latency(ok);
     json!({
         "method": method.name(),
         "steps": method.steps(),
@@ -176,8 +191,8 @@ fn summary(method: &Method, ok: &[Record], failed: &[(String, String)], wall_s: 
         "failed": failed.iter().map(|(n, e)| json!({"name": n, "error": e})).collect::<Vec<_>>(),
         "wall_s": wall_s,
         "frames_per_s": ok.len() as f64 / wall_s.max(1e-9),
-        "latency_ms": {"median": percentile(&ms, 0.5), "p95": percentile(&ms, 0.95), "max": ms.last()},
-        "planning_ms": ok.iter().map(|r| r.plan_ms).sum::<f64>(),
+        "latency_ms": {"median": median, "p95": p95, "max": max},
+        "planning_ms": planning(ok),
         "per_frame": ok.iter().map(|r| json!({
             "name": r.name, "ms": r.ms, "plan_ms": r.plan_ms, "steps_done": r.steps,
             "width": r.size.0, "height": r.size.1, "start": r.start,
@@ -372,17 +387,14 @@ pub fn infer(a: &InferArgs) -> Result<ExitCode> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&doc)?);
     }
-    let lat = &doc["latency_ms"];
+    let [median, p95, max] = latency(&ok);
     eprintln!(
-        "{} of {} pairs with {} in {wall:.1} s ({:.2} frames/s); latency median {:.0} ms, p95 {:.0} ms, max {:.0} ms (planning {:.0} ms, not counted) -> {}",
+        "{} of {} pairs with {} in {wall:.1} s ({:.2} frames/s); latency median {median:.0} ms, p95 {p95:.0} ms, max {max:.0} ms (planning {:.0} ms, not counted) -> {}",
         ok.len(),
         pairs.len(),
         method.name(),
-        doc["frames_per_s"].as_f64().unwrap_or(0.0),
-        lat["median"].as_f64().unwrap_or(f64::NAN),
-        lat["p95"].as_f64().unwrap_or(f64::NAN),
-        lat["max"].as_f64().unwrap_or(f64::NAN),
-        doc["planning_ms"].as_f64().unwrap_or(0.0),
+        ok.len() as f64 / wall.max(1e-9),
+        planning(&ok),
         folders.disparity.display()
     );
     if ok.is_empty() {
