@@ -68,8 +68,8 @@ impl<E: fmt::Display> fmt::Display for SampleError<E> {
 
 impl<E: fmt::Debug + fmt::Display> core::error::Error for SampleError<E> {}
 
-/// Checks a buffer length, naming the buffer in the error.
-pub(crate) fn check_len(buffer: &'static str, actual: usize, expected: usize) -> Result<(), Error> {
+/// Checks a buffer length, naming the buffer in the error ([`Error::BufferSize`]).
+pub fn check_len(buffer: &'static str, actual: usize, expected: usize) -> Result<(), Error> {
     if actual == expected {
         Ok(())
     } else {

@@ -45,62 +45,37 @@
 //! ```
 //!
 //! Modules follow the paper's concepts: [`schedule`], [`twohot`], [`filter`], [`ddim`],
-//! [`renewal`], [`integrate`], [`regress`], [`conv3d`], [`head`], [`pointwise`], [`conv2d`], [`upsample`], [`volume`], [`noise`], [`metrics`], and the loop
-//! in [`sampler`], configured by [`config`].
+//! [`renewal`], [`integrate`], [`regress`], [`volume`], [`noise`], [`metrics`], and the loop
+//! in [`sampler`], configured by [`config`]; [`simd`] is the one run-time choice of
+//! instruction set. The network's layers (convolutions and the fused aggregator top) are
+//! not here: they are the `dv-kernels` crate's.
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
 
 pub mod config;
-pub mod conv2d;
-pub mod conv3d;
 pub mod ddim;
 pub mod error;
 pub mod filter;
 pub mod grid;
-pub mod head;
 pub mod integrate;
 pub mod metrics;
 pub mod noise;
-pub mod pointwise;
 pub mod regress;
 pub mod renewal;
 pub mod sampler;
 pub mod schedule;
-mod simd;
+pub mod simd;
 pub mod twohot;
-pub mod upsample;
 pub mod volume;
-pub mod winograd;
 pub mod workspace;
 
 pub use config::{Config, EpsFrom, Preset, Start};
-pub use conv2d::Conv2d;
-pub use conv3d::{Conv3d, PhaseConv};
 pub use error::{Error, SampleError};
 pub use filter::TimeBias;
 pub use grid::{Grid, Map, Pixels, DOWNSAMPLE};
-pub use head::Head;
 pub use metrics::Metrics;
 pub use noise::{NoiseSource, Pcg32, Replay};
-pub use pointwise::Pointwise;
 pub use renewal::Renewal;
 pub use sampler::{Aggregator, Budget, MaxSteps, Sampler, StepReport, Unlimited};
 pub use schedule::{Schedule, MAX_STEPS, T};
-pub use upsample::UpsampleHead;
 pub use volume::{Features, Recipe, VolumeData, VolumeView};
-pub use winograd::{Winograd, Winograd3d};
 pub use workspace::Workspace;
-
-/// Helpers of the unit tests.
-#[cfg(test)]
-pub(crate) mod testutil {
-    /// `n` pseudo-random values in `[-0.5, 0.5)` from `seed` (a 32-bit LCG).
-    pub(crate) fn lcg(seed: u32, n: usize) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (s >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-            })
-            .collect()
-    }
-}

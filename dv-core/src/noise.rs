@@ -187,7 +187,7 @@ struct Pairs<'a> {
     out: &'a mut [f32],
 }
 
-crate::simd::simd_dispatch!(
+crate::simd_dispatch!(
     /// [`transform`] for the best instruction set the CPU has (bit-identical either way).
     fn transform_any(pairs: Pairs<'_>) => transform
 );

@@ -21,7 +21,7 @@
 //! lanes of one vector, every value a plain lane-wise sequence of operations (SSE2 on any
 //! x86-64, NEON on aarch64; with `std` on x86-64 an AVX-512F or AVX2 copy is chosen at run
 //! time, bit-identical). Each of these choices was kept because criterion's `regress` at
-//! 640×480 got faster with it (`cargo bench -p dv-core --features std --bench kernels --
+//! 640×480 got faster with it (`cargo bench -p dv-core --features std --bench math --
 //! regress`, ~19.5 ms against 228 ms for one `exp` per term): per-cell exponentials and the
 //! segments' sums in closed form, pixels as lanes, the strip's exponentials as one run, f64
 //! moments (no f32 underflow: trained costs have levels far below the rest), and the
@@ -547,7 +547,7 @@ struct Job<'a> {
     uncertainty: Option<&'a mut [f32]>,
 }
 
-crate::simd::simd_dispatch!(
+crate::simd_dispatch!(
     /// [`rows`] for the best instruction set the CPU has (AVX2 has twice the lanes of the
     /// SSE2 baseline, AVX-512F four times; every value is bit-identical whichever runs).
     fn rows_any<const L: usize>(job: Job<'_>) => rows

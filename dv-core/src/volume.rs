@@ -325,7 +325,7 @@ fn fill_f16(job: Build<'_, f16>) {
     fill(job)
 }
 
-crate::simd::simd_dispatch!(
+crate::simd_dispatch!(
     /// [`fill_f16`] for the best instruction set the CPU has (the same bits either way: the
     /// sums run in one order, and [`narrow`] is exact).
     fn fill_f16_any(job: Build<'_, f16>) => fill_f16
@@ -405,9 +405,9 @@ impl<'a> VolumeView<'a> {
 
     /// Channel `c`'s `dst.len()` values from cell `at` (`l·h·w + y·w + x`) widened to f32,
     /// times `filter`'s values at the same cells when given (the product `V ⊙ W`, Eq. 9, in
-    /// f32 as a graph computes it). For the kernels: bounds are the slices' own.
+    /// f32 as a graph computes it), for `dv-kernels`; panics when the row runs past the volume.
     #[inline(always)]
-    pub(crate) fn row_f32(&self, c: usize, at: usize, filter: Option<&[f32]>, dst: &mut [f32]) {
+    pub fn row_f32(&self, c: usize, at: usize, filter: Option<&[f32]>, dst: &mut [f32]) {
         let (w, src) = (dst.len(), c * self.levels * self.cells() + at);
         match self.data {
             VolumeData::F16(d) => widen(&d[src..src + w], dst),

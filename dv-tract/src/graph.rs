@@ -83,9 +83,9 @@ pub fn sized_file(file: &str, w: usize, h: usize) -> String {
 pub(crate) type Plan = Arc<TypedRunnableModel>;
 
 /// A graph's trailing one-output-channel 3×3×3 convolution (stride 1, zero padding 1), taken
-/// out of the plan to run in `dv_core::head`: tract's matrix kernels compute 16 output channels
+/// out of the plan to run in `dv_kernels::cost_head`: tract's matrix kernels compute 16 output channels
 /// at a time, so this layer ran at 1/16 of their speed (115 of 522 ms of the reference
-/// aggregator's pass at 640×480, 24 ms in `dv_core::head`).
+/// aggregator's pass at 640×480, 24 ms in `dv_kernels::cost_head`).
 #[derive(Debug, Clone)]
 pub(crate) struct PeeledHead {
     /// `[C][3][3][3]`.
@@ -96,11 +96,11 @@ pub(crate) struct PeeledHead {
 
 impl PeeledHead {
     /// The `dv-core` view of it.
-    pub(crate) fn head(&self) -> std::result::Result<dv_core::Head<'_>, dv_core::Error> {
-        dv_core::Head::new(&self.weights, self.bias)
+    pub(crate) fn head(&self) -> std::result::Result<dv_kernels::CostHead<'_>, dv_core::Error> {
+        dv_kernels::CostHead::new(&self.weights, self.bias)
     }
 
-    /// Makes the input of `model`'s only output a trailing convolution `dv_core::head` computes
+    /// Makes the input of `model`'s only output a trailing convolution `dv_kernels::cost_head` computes
     /// (f32, one output channel, 3×3×3, stride and dilation 1, padding 1, one group, constant
     /// weights and bias, batch 1; possibly followed by a cast) the model's output instead, and
     /// returns that convolution's weights. Any other graph is left as it is (`None`).
@@ -128,7 +128,7 @@ impl PeeledHead {
             || dims.len() != 5
             || dims[0] != 1
             || dims[1] != channels
-            || weights.len() != channels * dv_core::head::TAPS
+            || weights.len() != channels * dv_kernels::cost_head::TAPS
             || bias.len() != 1
         {
             return None;
@@ -148,10 +148,10 @@ enum Source {
 /// Which `dv-core` kernel computes a peeled layer of the volume.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum FirstLayer {
-    /// A 1×1×1 convolution, `dv_core::pointwise`: tract packs the whole f32 volume into its
+    /// A 1×1×1 convolution, `dv_kernels::pointwise`: tract packs the whole f32 volume into its
     /// matrix-panel layout for it (59 MB and 55 ms at 640×480 for a 28 ms product).
     Pointwise,
-    /// A stride-2 3×3×3 convolution with zero padding 1, `dv_core::conv3d`: in tract it needs
+    /// A stride-2 3×3×3 convolution with zero padding 1, `dv_kernels::conv3d`: in tract it needs
     /// the f32 volume, `V ⊙ W` and a padded copy (63 MB), ~90 ms a pass at 640×480.
     Down,
 }
@@ -163,7 +163,7 @@ pub(crate) enum FirstLayer {
 pub(crate) struct PeeledInput {
     /// The kernel that computes it.
     pub(crate) layer: FirstLayer,
-    /// `[O][C]` (pointwise), or `[O][C][3][3][3]` as `dv_core::Conv3d::pack` packs them.
+    /// `[O][C]` (pointwise), or `[O][C][3][3][3]` as `dv_kernels::Conv3d::pack` packs them.
     pub(crate) weights: Vec<f32>,
     /// `[O]`.
     pub(crate) bias: Vec<f32>,
@@ -183,12 +183,12 @@ pub(crate) struct PeeledInput {
 }
 
 /// A stride-1 3×3×3 convolution (zero padding 1) of the f32 output before it, run in
-/// `dv_core::winograd` (`Winograd3d`): tract runs it as a matrix product over a lazily built
+/// `dv_kernels::winograd` (`Winograd3d`): tract runs it as a matrix product over a lazily built
 /// im2col matrix, and Winograd's `F(4×4, 3×3)` over rows and columns is ~2× the direct
-/// `dv_core::conv3d` tiles (criterion `conv3d_c16_o16_eighth` vs `winograd3d_c16_o16_eighth`).
+/// `dv_kernels::conv3d` tiles (criterion `conv3d_c16_o16_eighth` vs `winograd3d_c16_o16_eighth`).
 #[derive(Debug, Clone)]
 pub(crate) struct Stage {
-    /// `[O][C][3][3][3]` as `dv_core::Winograd3d::pack` packs them.
+    /// `[O][C][3][3][3]` as `dv_kernels::Winograd3d::pack` packs them.
     pub(crate) weights: Vec<f32>,
     /// `[O]`.
     pub(crate) bias: Vec<f32>,
@@ -200,22 +200,22 @@ pub(crate) struct Stage {
 
 impl Stage {
     /// The `dv-core` view of it.
-    pub(crate) fn conv(&self) -> std::result::Result<dv_core::Winograd3d<'_>, dv_core::Error> {
-        dv_core::Winograd3d::new(&self.weights, &self.bias, self.inputs)
+    pub(crate) fn conv(&self) -> std::result::Result<dv_kernels::Winograd3d<'_>, dv_core::Error> {
+        dv_kernels::Winograd3d::new(&self.weights, &self.bias, self.inputs)
     }
 }
 
 /// The `dv-core` 3×3×3 convolution (stride 1) over packed weights, its input channels read off
 /// their length.
-fn conv3d<'a>(packed: &'a [f32], bias: &'a [f32]) -> std::result::Result<dv_core::Conv3d<'a>, dv_core::Error> {
-    let per_input = dv_core::Conv3d::packed_len(1, bias.len()).max(1);
-    dv_core::Conv3d::new(packed, bias, packed.len() / per_input)
+fn conv3d<'a>(packed: &'a [f32], bias: &'a [f32]) -> std::result::Result<dv_kernels::Conv3d<'a>, dv_core::Error> {
+    let per_input = dv_kernels::Conv3d::packed_len(1, bias.len()).max(1);
+    dv_kernels::Conv3d::new(packed, bias, packed.len() / per_input)
 }
 
-/// `weights` (`[O][C][3][3][3]`) packed for `dv_core::Conv3d`.
+/// `weights` (`[O][C][3][3][3]`) packed for `dv_kernels::Conv3d`.
 fn packed3d(weights: &[f32], c: usize, o: usize) -> Option<Vec<f32>> {
-    let mut packed = vec![0.0; dv_core::Conv3d::packed_len(c, o)];
-    dv_core::Conv3d::pack(weights, c, o, &mut packed).ok()?;
+    let mut packed = vec![0.0; dv_kernels::Conv3d::packed_len(c, o)];
+    dv_kernels::Conv3d::pack(weights, c, o, &mut packed).ok()?;
     Some(packed)
 }
 
@@ -237,12 +237,12 @@ impl Feed {
 
 impl PeeledInput {
     /// The `dv-core` pointwise view of it.
-    pub(crate) fn pointwise(&self) -> std::result::Result<dv_core::Pointwise<'_>, dv_core::Error> {
-        dv_core::Pointwise::new(&self.weights, &self.bias)
+    pub(crate) fn pointwise(&self) -> std::result::Result<dv_kernels::Pointwise<'_>, dv_core::Error> {
+        dv_kernels::Pointwise::new(&self.weights, &self.bias)
     }
 
     /// The `dv-core` strided view of it.
-    pub(crate) fn down(&self) -> std::result::Result<dv_core::Conv3d<'_>, dv_core::Error> {
+    pub(crate) fn down(&self) -> std::result::Result<dv_kernels::Conv3d<'_>, dv_core::Error> {
         conv3d(&self.weights, &self.bias)?.with_stride(2)
     }
 
@@ -300,8 +300,8 @@ impl PeeledInput {
             {
                 break;
             }
-            let mut packed = vec![0.0; dv_core::Winograd3d::packed_len(c, o)];
-            if dv_core::Winograd3d::pack(&weights, c, o, &mut packed).is_err() {
+            let mut packed = vec![0.0; dv_kernels::Winograd3d::packed_len(c, o)];
+            if dv_kernels::Winograd3d::pack(&weights, c, o, &mut packed).is_err() {
                 break;
             }
             let relu = relu_after(next);
@@ -396,7 +396,7 @@ impl PeeledInput {
         };
         let (o, c) = (conv.pool_spec.output_channels, conv.pool_spec.input_channels);
         let taps = if layer == FirstLayer::Down {
-            dv_core::head::TAPS
+            dv_kernels::cost_head::TAPS
         } else {
             1
         };
@@ -510,7 +510,7 @@ fn drop_unused_inputs(model: &mut TypedModel, feeds: &mut Vec<Feed>) -> TractRes
     Ok(())
 }
 
-/// An aggregator's top taken out of the plan to run in `dv_core::upsample`: the graph (its
+/// An aggregator's top taken out of the plan to run in `dv_kernels::top`: the graph (its
 /// head already peeled) ended in `relu(up(P) + relu(skip))`, `up` the three transposes that
 /// interleave a phase convolution's eight parities (~60 ms a pass at 640×480 and two 29.5 MB
 /// copies) and `skip` a peeled 1×1×1 convolution of the volume. The plan now ends at `P`.
@@ -526,15 +526,15 @@ pub(crate) struct PeeledTail {
 }
 
 /// The last two convolutions before a peeled top, taken out of the plan: a stride-1 3×3×3
-/// convolution and its ReLU (the reference aggregators' `mid3`, by `dv_core::Winograd3d`) and
+/// convolution and its ReLU (the reference aggregators' `mid3`, by `dv_kernels::Winograd3d`) and
 /// the 2×2×2 phase convolution of its output zero-padded at the far ends (`up1`'s, by
-/// `dv_core::PhaseConv`). In tract both were matrix products over lazily packed im2col
+/// `dv_kernels::PhaseConv`). In tract both were matrix products over lazily packed im2col
 /// matrices, the packing as long as the products, with fresh outputs (up to 29.5 MB) each run.
 #[derive(Debug, Clone)]
 pub(crate) struct PeeledPhases {
     /// The 3×3×3 convolution (`Winograd3d` weights) and its ReLU.
     pub(crate) mid: Stage,
-    /// The phase convolution's weights packed for `dv_core::PhaseConv`.
+    /// The phase convolution's weights packed for `dv_kernels::PhaseConv`.
     pub(crate) weights: Vec<f32>,
     /// `[8·C]`.
     pub(crate) bias: Vec<f32>,
@@ -544,8 +544,8 @@ pub(crate) struct PeeledPhases {
 
 impl PeeledPhases {
     /// The phase convolution's `dv-core` view.
-    pub(crate) fn phase_conv(&self) -> std::result::Result<dv_core::PhaseConv<'_>, dv_core::Error> {
-        dv_core::PhaseConv::new(&self.weights, &self.bias, self.mid.bias.len())
+    pub(crate) fn phase_conv(&self) -> std::result::Result<dv_kernels::PhaseConv<'_>, dv_core::Error> {
+        dv_kernels::PhaseConv::new(&self.weights, &self.bias, self.mid.bias.len())
     }
 
     /// Ends the plan at the input of `phases`' convolutions when `phases` is a 2×2×2
@@ -631,10 +631,10 @@ impl PeeledPhases {
         if model.outlet_successors(at).first().map(|n| n.node) != Some(node.id) {
             return None;
         }
-        let mut mid_packed = vec![0.0; dv_core::Winograd3d::packed_len(cm, om)];
-        dv_core::Winograd3d::pack(&mw, cm, om, &mut mid_packed).ok()?;
-        let mut packed = vec![0.0; dv_core::PhaseConv::packed_len(c, o)];
-        dv_core::PhaseConv::pack(&w, c, o, &mut packed).ok()?;
+        let mut mid_packed = vec![0.0; dv_kernels::Winograd3d::packed_len(cm, om)];
+        dv_kernels::Winograd3d::pack(&mw, cm, om, &mut mid_packed).ok()?;
+        let mut packed = vec![0.0; dv_kernels::PhaseConv::packed_len(c, o)];
+        dv_kernels::PhaseConv::pack(&w, c, o, &mut packed).ok()?;
         let peeled = PeeledPhases {
             mid: Stage {
                 weights: mid_packed,
@@ -729,8 +729,8 @@ pub(crate) enum Value {
 /// One 2-D convolution of [`PeeledConvs`], with the residual add and ReLU after it.
 #[derive(Debug, Clone)]
 pub(crate) struct ConvStep {
-    /// The weights packed for `dv_core::conv2d` ([`dv_core::Conv2d::pack`]), or for
-    /// `dv_core::winograd` ([`dv_core::Winograd::pack`]) when `winograd`.
+    /// The weights packed for `dv_kernels::conv2d` ([`dv_kernels::Conv2d::pack`]), or for
+    /// `dv_kernels::winograd` ([`dv_kernels::Winograd::pack`]) when `winograd`.
     pub(crate) packed: Vec<f32>,
     /// Whether it runs as Winograd's `F(4×4, 3×3)` (every 3×3 stride-1 step: ~1.5× faster
     /// than the direct tiles on the reference encoder's 32 → 32 convolutions, criterion
@@ -758,7 +758,7 @@ pub(crate) struct ConvStep {
 
 impl ConvStep {
     /// The step for `weights` (`[O][C][k][k]`) and `bias`, output `dims` `[O, h, w]`, its data
-    /// and residual yet to be set (`None` when `dv_core::conv2d` refuses them).
+    /// and residual yet to be set (`None` when `dv_kernels::conv2d` refuses them).
     fn new(
         weights: &[f32],
         bias: Vec<f32>,
@@ -768,12 +768,12 @@ impl ConvStep {
     ) -> Option<ConvStep> {
         let winograd = k == 3 && stride == 1;
         let packed = if winograd {
-            let mut packed = vec![0.0; dv_core::Winograd::packed_len(inputs, dims[0])];
-            dv_core::Winograd::pack(weights, inputs, dims[0], &mut packed).ok()?;
+            let mut packed = vec![0.0; dv_kernels::Winograd::packed_len(inputs, dims[0])];
+            dv_kernels::Winograd::pack(weights, inputs, dims[0], &mut packed).ok()?;
             packed
         } else {
-            let mut packed = vec![0.0; dv_core::Conv2d::packed_len(inputs, dims[0], k)];
-            dv_core::Conv2d::pack(weights, inputs, dims[0], k, &mut packed).ok()?;
+            let mut packed = vec![0.0; dv_kernels::Conv2d::packed_len(inputs, dims[0], k)];
+            dv_kernels::Conv2d::pack(weights, inputs, dims[0], k, &mut packed).ok()?;
             packed
         };
         let step = ConvStep {
@@ -799,10 +799,10 @@ impl ConvStep {
     /// The `dv-core` view of it.
     pub(crate) fn kernel(&self) -> std::result::Result<Kernel<'_>, dv_core::Error> {
         Ok(if self.winograd {
-            Kernel::Winograd(dv_core::Winograd::new(&self.packed, &self.bias, self.inputs)?)
+            Kernel::Winograd(dv_kernels::Winograd::new(&self.packed, &self.bias, self.inputs)?)
         } else {
             Kernel::Direct(
-                dv_core::Conv2d::new(&self.packed, &self.bias, self.inputs, self.k)?.with_stride(self.stride)?,
+                dv_kernels::Conv2d::new(&self.packed, &self.bias, self.inputs, self.k)?.with_stride(self.stride)?,
             )
         })
     }
@@ -812,9 +812,9 @@ impl ConvStep {
 #[derive(Debug, Clone, Copy)]
 pub(crate) enum Kernel<'a> {
     /// The direct register tiles.
-    Direct(dv_core::Conv2d<'a>),
+    Direct(dv_kernels::Conv2d<'a>),
     /// Winograd's `F(4×4, 3×3)`.
-    Winograd(dv_core::Winograd<'a>),
+    Winograd(dv_kernels::Winograd<'a>),
 }
 
 impl Kernel<'_> {
@@ -826,7 +826,7 @@ impl Kernel<'_> {
         }
     }
 
-    /// `dv_core::Conv2d::run` (the same contract for both kernels).
+    /// `dv_kernels::Conv2d::run` (the same contract for both kernels).
     #[allow(clippy::too_many_arguments)] // the kernels' own arguments
     pub(crate) fn run(
         &self,
@@ -847,7 +847,7 @@ impl Kernel<'_> {
 
 /// A graph's trailing 2-D convolutions (1×1 or 3×3 at stride 1, 3×3 at stride 2, zero padding
 /// `k / 2`, constant weights and bias, f32, batch 1), each with the residual add and ReLU that
-/// follow it, taken out of the plan to run in `dv_core::conv2d`: tract packs a lazy im2col
+/// follow it, taken out of the plan to run in `dv_kernels::conv2d`: tract packs a lazy im2col
 /// matrix for each 3×3 one, and the reference encoder's eight 32 → 32 residual-block
 /// convolutions were 45 of its 68 ms at 640×480 (2.7–4× onnxruntime). The plan's outputs
 /// become the data those layers start from (for the reference encoder: its two inputs, the
@@ -895,7 +895,7 @@ struct ConvWalk {
 }
 
 impl ConvWalk {
-    /// `outlet`'s value: a step when it ends in a layer `dv_core::conv2d` runs (its data
+    /// `outlet`'s value: a step when it ends in a layer `dv_kernels::conv2d` runs (its data
     /// walked first), else a plan output.
     fn value(&mut self, model: &TypedModel, outlet: OutletId) -> Value {
         // One value for an outlet and its no-op casts (NNEF graphs have them): computed once.
@@ -942,7 +942,7 @@ impl ConvWalk {
     }
 }
 
-/// The convolution at `outlet` when `dv_core::conv2d` runs it (see [`PeeledConvs`]): its
+/// The convolution at `outlet` when `dv_kernels::conv2d` runs it (see [`PeeledConvs`]): its
 /// data's outlet and the step, its data and residual yet to be set.
 fn conv2d_layer(model: &TypedModel, outlet: OutletId) -> Option<(OutletId, ConvStep)> {
     let node = model.node(outlet.node);

@@ -46,9 +46,9 @@ pub struct Options {
     /// Threads for tract's matrix products (1: the calling thread only).
     pub threads: usize,
     /// Leave every layer of the aggregator graphs in tract: a trailing one-channel 3×3×3
-    /// convolution is otherwise run by `dv_core::head`, a 1×1×1 convolution of the volume by
-    /// `dv_core::pointwise` and a stride-2 3×3×3 one (with the stride-1 ones behind it) by
-    /// `dv_core::conv3d` (same result within f32 rounding; for comparisons).
+    /// convolution is otherwise run by `dv_kernels::cost_head`, a 1×1×1 convolution of the volume by
+    /// `dv_kernels::pointwise` and a stride-2 3×3×3 one (with the stride-1 ones behind it) by
+    /// `dv_kernels::conv3d` (same result within f32 rounding; for comparisons).
     pub layers_in_graph: bool,
     /// Keep peak RSS near the live heap: [`Pipeline::new`] has the C heap map blocks of 2 MB
     /// and more straight from the OS ([`crate::alloc::map_large_blocks`], process-wide) and
@@ -130,7 +130,7 @@ pub struct Timings {
     pub prepare: Duration,
     /// Encoder graph.
     pub encoder: Duration,
-    /// The encoder's layers run in `dv_core::conv2d` (part of `encoder`; all of them for the
+    /// The encoder's layers run in `dv_kernels::conv2d` (part of `encoder`; all of them for the
     /// reference encoder).
     pub encoder_convs: Duration,
     /// Cost-volume construction (dv-core).
@@ -141,19 +141,19 @@ pub struct Timings {
     pub passes: Vec<Duration>,
     /// All fused regressions of the frame (dv-core, on `threads` threads).
     pub regress: Duration,
-    /// All aggregator heads run in `dv_core::head`, with the peeled tops around them
-    /// (`dv_core::UpsampleHead`: the interleave, skip and ReLUs, and the phase convolutions
+    /// All aggregator heads run in `dv_kernels::cost_head`, with the peeled tops around them
+    /// (`dv_kernels::AggregatorTop`: the interleave, skip and ReLUs, and the phase convolutions
     /// made level by level inside it); part of `base` and `passes`.
     pub head: Duration,
-    /// All aggregator skip convolutions run in `dv_core::pointwise` (part of `base` and
+    /// All aggregator skip convolutions run in `dv_kernels::pointwise` (part of `base` and
     /// `passes`).
     pub pointwise: Duration,
     /// All aggregator first strided convolutions, and the stride-1 ones peeled with them, run
-    /// in `dv_core::conv3d` (part of `base` and `passes`).
+    /// in `dv_kernels::conv3d` (part of `base` and `passes`).
     pub down: Duration,
     /// All aggregator 3×3×3 convolutions before the peeled phase convolutions, run in
-    /// `dv_core::Winograd3d` (part of `base` and `passes`; not in `head`). The phase
-    /// convolutions themselves (`dv_core::PhaseConv`) run level by level inside the top, so
+    /// `dv_kernels::Winograd3d` (part of `base` and `passes`; not in `head`). The phase
+    /// convolutions themselves (`dv_kernels::PhaseConv`) run level by level inside the top, so
     /// their time is in `head`.
     pub phases: Duration,
     /// The whole sampler (graph runs included).
@@ -312,7 +312,7 @@ impl Graphs<'_> {
         let mut t = match p.layer {
             FirstLayer::Pointwise => {
                 let k = p.pointwise()?;
-                let scratch = dv_core::Pointwise::scratch_len(v);
+                let scratch = dv_kernels::Pointwise::scratch_len(v);
                 self.bands(&shape, scratch, |ch, out, sc| k.run(v, filter, ch, out, sc))?
             }
             FirstLayer::Down => {
@@ -362,7 +362,7 @@ impl Graphs<'_> {
     /// A peeled 3-D convolution's output of `shape` (`[1, O, L', h', w']`) computed by `f` in
     /// bands of its output levels, one per thread, `f` given `scratch` f32s: a band reads only
     /// the input levels under it, where bands of output channels would each widen and filter
-    /// the whole input volume. Bit-identical to one band (`dv_core::Conv3d::run_levels`).
+    /// the whole input volume. Bit-identical to one band (`dv_kernels::Conv3d::run_levels`).
     fn level_bands<F>(&self, shape: &[usize], scratch: usize, f: F) -> Result<Tensor>
     where
         F: Fn(std::ops::Range<usize>, &mut [f32], &mut [f32]) -> std::result::Result<(), dv_core::Error> + Sync,
@@ -462,13 +462,13 @@ impl Graphs<'_> {
                 })
             }
             Some(tail) => {
-                let top = dv_core::UpsampleHead::new(tail.skip.pointwise()?, head)?;
+                let top = dv_kernels::AggregatorTop::new(tail.skip.pointwise()?, head)?;
                 let (v, w) = vw;
                 let filter = if tail.skip.filtered { w } else { None };
                 match &tail.phase_convs {
                     None => {
                         let phases = graph::output_f32(file, &out[0], &tail.phases)?;
-                        let scratch = dv_core::UpsampleHead::scratch_len(v, top.channels());
+                        let scratch = dv_kernels::AggregatorTop::scratch_len(v, top.channels());
                         in_bands(self.threads, cost, plane, scratch, |planes, c, s| {
                             top.run(phases, v, filter, planes, c, s)
                         })
@@ -488,7 +488,7 @@ impl Graphs<'_> {
                         // 640×480, 88 MB at 1280×720).
                         let k = p.phase_conv()?;
                         let y = VolumeView::new(VolumeData::F32(&y), yc, l, h, w)?;
-                        let top_len = dv_core::UpsampleHead::streamed_scratch_len(v, top.channels());
+                        let top_len = dv_kernels::AggregatorTop::streamed_scratch_len(v, top.channels());
                         let scratch = top_len + k.scratch_len(&y);
                         in_bands(self.threads, cost, plane, scratch, |planes, c, s| {
                             let (s, conv) = s.split_at_mut(top_len);

@@ -1,7 +1,7 @@
-//! The aggregators' last convolution runs in `dv_core::head` when a plan ends in one (the
+//! The aggregators' last convolution runs in `dv_kernels::cost_head` when a plan ends in one (the
 //! shipped bundle's f32, f16 and int8 plans: the int8 graphs keep their one-channel head in
 //! float, `models/quantize.py`), and their convolutions of the volume (1×1×1 and stride-2
-//! 3×3×3) in `dv_core::pointwise` and `dv_core::conv3d` when they are f32 ones (f32 plans); in
+//! 3×3×3) in `dv_kernels::pointwise` and `dv_kernels::conv3d` when they are f32 ones (f32 plans); in
 //! tract otherwise (the int8 graphs' other layers are quantised) or when asked to
 //! (`Options::layers_in_graph`). Both ways give the same disparity within rounding.
 

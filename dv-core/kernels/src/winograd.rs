@@ -14,7 +14,7 @@
 //! (a few ulps of the inputs' scale, see the tests).
 //!
 //! ```
-//! use dv_core::winograd::Winograd;
+//! use dv_kernels::winograd::Winograd;
 //! // One channel in and out, a 3×3 box sum plus 0.5, then ReLU.
 //! let weights = [1.0f32; 9];
 //! let mut packed = vec![0.0f32; Winograd::packed_len(1, 1)];
@@ -28,13 +28,14 @@
 //! # Ok::<(), dv_core::Error>(())
 //! ```
 
-#[cfg(test)]
-use crate::conv2d::portable;
-use crate::conv2d::{rows_any, sweep, Conv2d, Job, Rows, Tile, BLOCK};
+use crate::conv2d::{Conv2d, Job};
 use crate::conv3d::Job as Job3d;
-use crate::error::{check_len, Error};
-use crate::volume::{VolumeData, VolumeView};
+#[cfg(test)]
+use crate::tile::portable;
+use crate::tile::{rows_any, sweep, Rows, Tile, BLOCK};
 use core::ops::Range;
+use dv_core::error::{check_len, Error};
+use dv_core::volume::{VolumeData, VolumeView};
 
 /// Points of the 6×6 transform.
 const POINTS: usize = 36;

@@ -10,7 +10,7 @@
 //! to the graph as an input.
 //!
 //! ```
-//! use dv_core::pointwise::Pointwise;
+//! use dv_kernels::pointwise::Pointwise;
 //! use dv_core::{VolumeData, VolumeView};
 //! // Two input channels, one output: 2·c0 − c1 + 0.5.
 //! let mix = Pointwise::new(&[2.0, -1.0], &[0.5])?;
@@ -23,9 +23,9 @@
 //! # Ok::<(), dv_core::Error>(())
 //! ```
 
-use crate::error::{check_len, Error};
-use crate::volume::VolumeView;
 use core::ops::Range;
+use dv_core::error::{check_len, Error};
+use dv_core::volume::VolumeView;
 
 /// The weights (`[O][C]`, output-channel major) and biases (`[O]`) of a 1×1×1 convolution.
 #[derive(Debug, Clone, Copy)]
@@ -111,7 +111,7 @@ struct Job<'a, 'v> {
     scratch: &'a mut [f32],
 }
 
-crate::simd::simd_dispatch!(
+dv_core::simd_dispatch!(
     /// [`mix`] for the best instruction set the CPU has.
     fn mix_any(job: Job<'_, '_>) => mix
 );
@@ -163,7 +163,7 @@ pub(crate) fn mix_row(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::volume::VolumeData;
+    use dv_core::volume::VolumeData;
     use half::f16;
 
     #[test]

@@ -14,46 +14,47 @@
 //! full-resolution voxels `(2l + pd, 2y + ph, 2x + pw)` of feature channel `c`.
 //!
 //! ```
-//! use dv_core::upsample::UpsampleHead;
-//! use dv_core::{Head, Pointwise, VolumeData, VolumeView};
+//! use dv_kernels::top::AggregatorTop;
+//! use dv_kernels::{CostHead, Pointwise};
+//! use dv_core::{VolumeData, VolumeView};
 //! // One volume channel, one feature channel; the skip is zero, the head copies its input.
 //! let skip = Pointwise::new(&[0.0], &[0.0])?;
 //! let mut taps = [0.0f32; 27];
 //! taps[13] = 1.0;
-//! let top = UpsampleHead::new(skip, Head::new(&taps, 0.0)?)?;
+//! let top = AggregatorTop::new(skip, CostHead::new(&taps, 0.0)?)?;
 //! let volume = [0.0f32; 2 * 2 * 2];
 //! let v = VolumeView::new(VolumeData::F32(&volume), 1, 2, 2, 2)?;
 //! let phases: Vec<f32> = (0..8).map(|p| p as f32 - 3.0).collect(); // one voxel per phase
 //! let mut cost = [0.0f32; 8];
-//! let mut scratch = vec![0.0f32; UpsampleHead::scratch_len(&v, 1)];
+//! let mut scratch = vec![0.0f32; AggregatorTop::scratch_len(&v, 1)];
 //! top.run(&phases, &v, None, 0..2, &mut cost, &mut scratch)?;
 //! assert_eq!(cost, [0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 4.0]); // ReLU of P, interleaved
 //! # Ok::<(), dv_core::Error>(())
 //! ```
 
-use crate::error::{check_len, Error};
-use crate::head::Head;
+use crate::cost_head::CostHead;
 use crate::pointwise::{mix_row, Pointwise};
-use crate::volume::VolumeView;
 use core::ops::Range;
+use dv_core::error::{check_len, Error};
+use dv_core::volume::VolumeView;
 
 /// The skip connection and head of an aggregator's top.
 #[derive(Debug, Clone, Copy)]
-pub struct UpsampleHead<'a> {
+pub struct AggregatorTop<'a> {
     skip: Pointwise<'a>,
-    head: Head<'a>,
+    head: CostHead<'a>,
 }
 
 /// Levels the ring holds: the three the head's depth taps read.
 const RING: usize = 3;
 
-impl<'a> UpsampleHead<'a> {
+impl<'a> AggregatorTop<'a> {
     /// The top with `skip` (volume channels → `C`) and `head` (`C` channels → cost).
-    pub fn new(skip: Pointwise<'a>, head: Head<'a>) -> Result<Self, Error> {
+    pub fn new(skip: Pointwise<'a>, head: CostHead<'a>) -> Result<Self, Error> {
         if skip.outputs() != head.channels() {
             return Err(Error::Dimensions("skip outputs differ from the head's channels"));
         }
-        Ok(UpsampleHead { skip, head })
+        Ok(AggregatorTop { skip, head })
     }
 
     /// Feature channels `C` (the phases hold `8·C`).
@@ -61,7 +62,7 @@ impl<'a> UpsampleHead<'a> {
         self.head.channels()
     }
 
-    /// f32s of scratch [`UpsampleHead::run`] needs for `v` and `channels` feature channels:
+    /// f32s of scratch [`AggregatorTop::run`] needs for `v` and `channels` feature channels:
     /// the ring of three feature levels, one skip row per channel, one volume row per channel.
     pub fn scratch_len(v: &VolumeView<'_>, channels: usize) -> usize {
         channels * (RING * v.cells() + v.w()) + v.channels() * v.w()
@@ -98,18 +99,18 @@ impl<'a> UpsampleHead<'a> {
         self.levels(&mut whole, v, filter, planes, out, scratch)
     }
 
-    /// f32s of scratch [`UpsampleHead::run_streamed`] needs: [`UpsampleHead::scratch_len`]'s
+    /// f32s of scratch [`AggregatorTop::run_streamed`] needs: [`AggregatorTop::scratch_len`]'s
     /// and one level of the phases (`8·C·(h/2)·(w/2)`).
     pub fn streamed_scratch_len(v: &VolumeView<'_>, channels: usize) -> usize {
         Self::scratch_len(v, channels) + 2 * channels * v.cells()
     }
 
-    /// [`UpsampleHead::run`] with the phases made one level at a time, as the top needs them:
+    /// [`AggregatorTop::run`] with the phases made one level at a time, as the top needs them:
     /// `phase_level(j, dst)` writes level `j` of every phase channel, `[8·C][h/2][w/2]`, into
     /// `dst`. Each is asked for once per call, in increasing order (a level of the phases
     /// feeds two consecutive full-resolution levels), so no more than one level of the phases
     /// is ever held: at 640×480 that is 1.2 MB instead of the whole 29.5 MB. The values are
-    /// [`UpsampleHead::run`]'s, bit for bit, when `phase_level` writes the same phases.
+    /// [`AggregatorTop::run`]'s, bit for bit, when `phase_level` writes the same phases.
     pub fn run_streamed<F>(
         &self,
         mut phase_level: F,
@@ -223,7 +224,7 @@ struct Phases<'a> {
     level_offset: usize,
 }
 
-/// Where [`UpsampleHead::levels`] gets level `j` of the phases.
+/// Where [`AggregatorTop::levels`] gets level `j` of the phases.
 trait PhaseSource {
     fn level(&mut self, j: usize) -> Result<Phases<'_>, Error>;
 }
@@ -270,7 +271,7 @@ impl<F: FnMut(usize, &mut [f32]) -> Result<(), Error>> PhaseSource for Streamed<
 
 /// Feature level `l`, all channels, into ring `slot`, its lengths checked.
 struct Level<'a, 'v> {
-    top: UpsampleHead<'a>,
+    top: AggregatorTop<'a>,
     phases: Phases<'a>,
     v: &'a VolumeView<'v>,
     filter: Option<&'a [f32]>,
@@ -281,7 +282,7 @@ struct Level<'a, 'v> {
     volume_rows: &'a mut [f32],
 }
 
-crate::simd::simd_dispatch!(
+dv_core::simd_dispatch!(
     /// [`level_rows`] for the best instruction set the CPU has.
     fn level_any(job: Level<'_, '_>) => level_rows
 );
@@ -330,16 +331,16 @@ fn level_rows(job: Level<'_, '_>) {
 mod tests {
     use super::*;
     use crate::testutil::lcg;
-    use crate::volume::VolumeData;
+    use dv_core::volume::VolumeData;
     use half::f16;
 
     /// The unfused form: the skip over the whole volume, the interleave and ReLUs written
     /// out, then the head on the full feature volume.
     #[allow(clippy::too_many_arguments)]
     fn unfused(
-        top: &UpsampleHead<'_>,
+        top: &AggregatorTop<'_>,
         skip: &Pointwise<'_>,
-        head: &Head<'_>,
+        head: &CostHead<'_>,
         phases: &[f32],
         v: &VolumeView<'_>,
         filter: Option<&[f32]>,
@@ -378,15 +379,15 @@ mod tests {
             let (sw, sb) = (lcg(3, c * ci), lcg(4, c));
             let (hw, phases) = (lcg(5, c * 27), lcg(6, c * n));
             let skip = Pointwise::new(&sw, &sb).unwrap();
-            let head = Head::new(&hw, 0.125).unwrap();
-            let top = UpsampleHead::new(skip, head).unwrap();
+            let head = CostHead::new(&hw, 0.125).unwrap();
+            let top = AggregatorTop::new(skip, head).unwrap();
             for (data, f) in [
                 (VolumeData::F32(&vals), None),
                 (VolumeData::F16(&halves), Some(&filt[..])),
             ] {
                 let v = VolumeView::new(data, ci, l, h, w).unwrap();
                 let want = unfused(&top, &skip, &head, &phases, &v, f);
-                let mut scratch = vec![0.0f32; UpsampleHead::scratch_len(&v, c)];
+                let mut scratch = vec![0.0f32; AggregatorTop::scratch_len(&v, c)];
                 let mut got = vec![0.0f32; n];
                 top.run(&phases, &v, f, 0..l, &mut got, &mut scratch).unwrap();
                 // The same products in the same order: the ring's zero levels add exact zeros
@@ -408,9 +409,10 @@ mod tests {
             let halves: Vec<f16> = lcg(1, ci * n).iter().map(|&x| f16::from_f32(x)).collect();
             let filt = lcg(2, n);
             let (sw, sb, hw, phases) = (lcg(3, c * ci), lcg(4, c), lcg(5, c * 27), lcg(6, c * n));
-            let top = UpsampleHead::new(Pointwise::new(&sw, &sb).unwrap(), Head::new(&hw, 0.125).unwrap()).unwrap();
+            let top =
+                AggregatorTop::new(Pointwise::new(&sw, &sb).unwrap(), CostHead::new(&hw, 0.125).unwrap()).unwrap();
             let v = VolumeView::new(VolumeData::F16(&halves), ci, l, h, w).unwrap();
-            let mut scratch = vec![0.0f32; UpsampleHead::scratch_len(&v, c)];
+            let mut scratch = vec![0.0f32; AggregatorTop::scratch_len(&v, c)];
             let mut want = vec![0.0f32; n];
             top.run(&phases, &v, Some(&filt), 0..l, &mut want, &mut scratch)
                 .unwrap();
@@ -424,7 +426,7 @@ mod tests {
                 }
                 Ok(())
             };
-            let mut scratch = vec![0.0f32; UpsampleHead::streamed_scratch_len(&v, c)];
+            let mut scratch = vec![0.0f32; AggregatorTop::streamed_scratch_len(&v, c)];
             let bands = [0..l, 0..1, 1..l / 2 + 1, l / 2 + 1..l];
             for band in bands {
                 let mut asked = Vec::new();
@@ -482,15 +484,15 @@ mod tests {
     #[test]
     fn refuses_bad_shapes() {
         let (sw, hw) = ([1.0f32; 2], [0.0f32; 27]);
-        let head = Head::new(&hw, 0.0).unwrap();
+        let head = CostHead::new(&hw, 0.0).unwrap();
         let two = Pointwise::new(&sw, &[0.0, 0.0]).unwrap(); // 1 → 2 channels
-        assert!(matches!(UpsampleHead::new(two, head), Err(Error::Dimensions(_))));
+        assert!(matches!(AggregatorTop::new(two, head), Err(Error::Dimensions(_))));
         let skip = Pointwise::new(&sw, &[0.0]).unwrap(); // 2 → 1
-        let top = UpsampleHead::new(skip, head).unwrap();
+        let top = AggregatorTop::new(skip, head).unwrap();
         let data = [0.0f32; 2 * 2 * 2 * 4];
         let v = VolumeView::new(VolumeData::F32(&data), 2, 2, 2, 4).unwrap();
         let phases = [0.0f32; 16];
-        let mut scratch = vec![0.0f32; UpsampleHead::scratch_len(&v, 1)];
+        let mut scratch = vec![0.0f32; AggregatorTop::scratch_len(&v, 1)];
         let mut out = [0.0f32; 16];
         assert!(top.run(&phases, &v, None, 0..2, &mut out, &mut scratch).is_ok());
         let bad = [

@@ -1,15 +1,11 @@
-//! criterion benchmarks of the per-frame kernels at 640×480 (grid 120×160, L = 48).
-//! `cargo bench -p dv-core --bench kernels`; ns/pixel = reported time / 307 200 (for
-//! `regress_centres`, which regresses a quarter of the pixels: / 76 800).
+//! criterion benchmarks of the reference network's layers at 640×480 (grid 120×160, L = 48),
+//! on the volume's f16 storage: `cargo bench -p dv-kernels --features std --bench kernels
+//! [-- NAME]`; ns/pixel = reported time / 307 200.
 #![allow(missing_docs)] // criterion_group! generates undocumented items
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use dv_core::ddim::{EpsCoef, StepCoef};
-use dv_core::volume::{build, Features, Recipe};
-use dv_core::{
-    filter, regress, twohot, Conv2d, Conv3d, Grid, Head, Map, NoiseSource, Pcg32, PhaseConv, Pixels, Pointwise,
-    Schedule, UpsampleHead, VolumeData, VolumeView, Winograd, Winograd3d,
-};
+use dv_core::{Grid, NoiseSource, Pcg32, VolumeData, VolumeView};
+use dv_kernels::{AggregatorTop, Conv2d, Conv3d, CostHead, PhaseConv, Pointwise, Winograd, Winograd3d};
 use half::f16;
 use std::hint::black_box;
 
@@ -27,67 +23,13 @@ fn kernels(c: &mut Criterion) {
     let mut g = c.benchmark_group("640x480");
     g.throughput(Throughput::Elements(pixels as u64));
     g.sample_size(10);
-
-    let recipe = Recipe {
-        groups: 8,
-        gwc_features: 32,
-        cat_features: 4,
-    };
-    let (gl, gr, cl, cr) = (rand(32 * cells), rand(32 * cells), rand(4 * cells), rand(4 * cells));
-    let feats = Features {
-        gwc_left: &gl,
-        gwc_right: &gr,
-        cat_left: &cl,
-        cat_right: &cr,
-        h: grid.h(),
-        w: grid.w(),
-    };
-    let mut vol = vec![f16::ZERO; recipe.channels() * L * cells];
-    g.bench_function("volume_gwc8_cat4_f16", |b| {
-        b.iter(|| build(&recipe, &feats, L, black_box(&mut vol)).unwrap())
-    });
-
-    let cost: Vec<f32> = rand(L * cells).iter().map(|v| 4.0 * v).collect();
-    let (mut d, mut u) = (vec![0.0; pixels], vec![0.0; pixels]);
-    g.bench_function("regress", |b| {
-        b.iter(|| regress::regress::<L>(black_box(&cost), grid, &mut d, &mut u).unwrap())
-    });
-    // A step that is not the last (and the base): the cell centres only, the quarter of the
-    // pixels the ×4 reduction reads, without uncertainty. The default's frame does one full
-    // `regress` and three of these.
-    let centres = Pixels::Centres.len(grid);
-    g.bench_function("regress_centres", |b| {
-        b.iter(|| {
-            let rows = 0..Pixels::Centres.rows(grid);
-            regress::regress_rows::<L>(black_box(&cost), grid, Pixels::Centres, rows, &mut d[..centres], None).unwrap()
-        })
-    });
-    // The same cost with a level in seven 300 logits down in a third of the cells, as trained
-    // costs have some: terms that far below the rest underflow f32 (slow on x86), not f64.
-    let far: Vec<f32> = (0..L * cells)
-        .map(|i| {
-            if (i / cells) % 7 == 3 && i % 3 == 0 {
-                -300.0
-            } else {
-                cost[i]
-            }
-        })
-        .collect();
-    g.bench_function("regress_far_levels", |b| {
-        b.iter(|| regress::regress::<L>(black_box(&far), grid, &mut d, &mut u).unwrap())
-    });
-    // Disparity alone (the base pass needs no uncertainty).
-    g.bench_function("regress_disparity_only", |b| {
-        b.iter(|| {
-            regress::regress_rows::<L>(black_box(&cost), grid, Pixels::All, 0..grid.height(), &mut d, None).unwrap()
-        })
-    });
-
+    // A volume of C = 16 channels (its values do not change the kernels' speed).
+    let vol: Vec<f16> = rand(16 * L * cells).into_iter().map(f16::from_f32).collect();
     // The reference aggregator's head: 8 channels, 3×3×3, one output channel.
     let (features, weights) = (rand(8 * L * cells), rand(8 * 27));
-    let head = Head::new(&weights, 0.1).unwrap();
+    let head = CostHead::new(&weights, 0.1).unwrap();
     let mut head_out = vec![0.0; L * cells];
-    g.bench_function("head_c8", |b| {
+    g.bench_function("cost_head_c8", |b| {
         b.iter(|| {
             head.run(black_box(&features), (L, grid.h(), grid.w()), 0..L, &mut head_out)
                 .unwrap()
@@ -109,9 +51,9 @@ fn kernels(c: &mut Criterion) {
     // The reference aggregators' fused top: the 64 phases (8 channels × 8 parities) at half
     // resolution interleaved, plus the skip above, ReLUs and the head, every level.
     let phases = rand(8 * L * cells);
-    let top = UpsampleHead::new(mix, head).unwrap();
-    let mut top_scratch = vec![0.0; UpsampleHead::scratch_len(&view, 8)];
-    g.bench_function("upsample_head_c8", |b| {
+    let top = AggregatorTop::new(mix, head).unwrap();
+    let mut top_scratch = vec![0.0; AggregatorTop::scratch_len(&view, 8)];
+    g.bench_function("top_c8", |b| {
         b.iter(|| {
             top.run(
                 black_box(&phases),
@@ -291,47 +233,6 @@ fn kernels(c: &mut Criterion) {
         })
     });
 
-    let x = rand(L * cells);
-    let bias = [0.1f32; L];
-    let mut w = vec![0.0; L * cells];
-    g.bench_function("filter", |b| {
-        b.iter(|| filter::compute::<L>(black_box(&x), &bias, &mut w).unwrap())
-    });
-
-    let disp: Vec<f32> = (0..pixels).map(|i| (i % 190) as f32).collect();
-    let mut reduced = vec![0.0; cells];
-    let mut th = vec![0.0; L * cells];
-    g.bench_function("twohot", |b| {
-        b.iter(|| {
-            twohot::reduce(
-                Map::all("d", black_box(&disp), grid).unwrap(),
-                grid,
-                4 * L,
-                &mut reduced,
-            )
-            .unwrap();
-            twohot::encode(&reduced, L, true, &mut th).unwrap();
-        })
-    });
-
-    let step = Schedule::cosine().ddim(5, 1.0).unwrap()[1];
-    let coef: StepCoef = step.update.unwrap().into();
-    let eps = EpsCoef::new(step.alpha_bar);
-    let z = rand(L * cells);
-    let mut state = x.clone();
-    g.bench_function("ddim_step", |b| {
-        b.iter(|| {
-            for (((s, &e), &a), &n) in state.iter_mut().zip(&w).zip(&th).zip(&z) {
-                *s = coef.next(a, eps.eps(e, a), n);
-            }
-            black_box(&state);
-        })
-    });
-    // One `[L][h][w]` draw: a frame of the default preset takes five.
-    let mut gauss = vec![0.0f32; L * cells];
-    g.bench_function("noise_gaussian", |b| {
-        b.iter(|| rng.fill_gaussian(black_box(&mut gauss)).unwrap())
-    });
     g.finish();
 }
 

@@ -14,7 +14,7 @@
 //! plan time (when it finds them) and feeds their output to the graph as an input.
 //!
 //! ```
-//! use dv_core::conv3d::Conv3d;
+//! use dv_kernels::conv3d::Conv3d;
 //! use dv_core::{VolumeData, VolumeView};
 //! // One channel in and out, the centre tap only, stride 2: every other voxel, plus 1.
 //! let mut weights = [0.0f32; 27];
@@ -32,10 +32,11 @@
 //! # Ok::<(), dv_core::Error>(())
 //! ```
 
-use crate::conv2d::{padded, rows_any, split_columns, sweep, Conv2d, Rows, Tile};
-use crate::error::{check_len, Error};
-use crate::volume::VolumeView;
+use crate::conv2d::Conv2d;
+use crate::tile::{padded, rows_any, split_columns, sweep, Rows, Tile};
 use core::ops::Range;
+use dv_core::error::{check_len, Error};
+use dv_core::volume::VolumeView;
 
 /// A 3×3×3 convolution with zero padding 1: a [`Conv2d`] whose `3·C` input channels are the
 /// `C` volume channels times the 3 depth taps (PyTorch's `[O][C][3][3][3]` weights are
@@ -413,7 +414,7 @@ impl Rows for Job<'_, '_, Conv3d<'_>> {
 mod tests {
     use super::*;
     use crate::testutil::lcg;
-    use crate::volume::VolumeData;
+    use dv_core::volume::VolumeData;
     use half::f16;
 
     /// `weights` (`[O][C][3][3][3]`) packed.
@@ -558,7 +559,7 @@ mod tests {
                 out: &mut reference,
                 scratch: &mut scratch,
             }
-            .rows::<4, 16>(crate::conv2d::portable);
+            .rows::<4, 16>(crate::tile::portable);
             assert!(reference.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()));
         }
     }
@@ -614,7 +615,7 @@ mod tests {
                 out: &mut reference,
                 scratch: &mut scratch,
             };
-            job.rows::<4, 16>(crate::conv2d::portable);
+            job.rows::<4, 16>(crate::tile::portable);
             assert!(whole.iter().zip(&reference).all(|(a, b)| a.to_bits() == b.to_bits()));
         }
     }

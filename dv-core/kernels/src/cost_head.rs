@@ -9,11 +9,11 @@
 //! plan time (when it finds one) and runs it here.
 //!
 //! ```
-//! use dv_core::head::Head;
+//! use dv_kernels::cost_head::CostHead;
 //! // Two channels; the centre tap of channel 1 copies it, bias 0.5.
 //! let mut weights = [0.0f32; 2 * 27];
 //! weights[27 + 13] = 1.0;
-//! let head = Head::new(&weights, 0.5)?;
+//! let head = CostHead::new(&weights, 0.5)?;
 //! let (levels, rows, cols) = (2, 3, 4);
 //! let x: Vec<f32> = (0..2 * levels * rows * cols).map(|i| i as f32).collect();
 //! let mut cost = vec![0.0f32; levels * rows * cols];
@@ -22,20 +22,20 @@
 //! # Ok::<(), dv_core::Error>(())
 //! ```
 
-use crate::error::{check_len, Error};
 use core::ops::Range;
+use dv_core::error::{check_len, Error};
 
 /// Taps of one channel's 3×3×3 kernel.
 pub const TAPS: usize = 27;
 
 /// The head's weights (`[C][3][3][3]`, depth then rows then columns) and bias.
 #[derive(Debug, Clone, Copy)]
-pub struct Head<'a> {
+pub struct CostHead<'a> {
     weights: &'a [f32],
     bias: f32,
 }
 
-impl<'a> Head<'a> {
+impl<'a> CostHead<'a> {
     /// A head over `weights.len() / 27` channels; the weights and bias must be finite.
     pub fn new(weights: &'a [f32], bias: f32) -> Result<Self, Error> {
         if weights.is_empty() || !weights.len().is_multiple_of(TAPS) {
@@ -44,7 +44,7 @@ impl<'a> Head<'a> {
         if !bias.is_finite() || !weights.iter().all(|w| w.is_finite()) {
             return Err(Error::NonFinite("head weights"));
         }
-        Ok(Head { weights, bias })
+        Ok(CostHead { weights, bias })
     }
 
     /// Input channels `C`.
@@ -93,14 +93,14 @@ impl<'a> Head<'a> {
 
 /// A head convolution with its lengths checked.
 struct Job<'a> {
-    head: Head<'a>,
+    head: CostHead<'a>,
     x: &'a [f32],
     dims: (usize, usize, usize),
     planes: Range<usize>,
     out: &'a mut [f32],
 }
 
-crate::simd::simd_dispatch!(
+dv_core::simd_dispatch!(
     /// [`planes_loop`] for the best instruction set the CPU has.
     fn planes_any(job: Job<'_>) => planes_loop
 );
@@ -185,7 +185,7 @@ fn row_start(
 /// order every other path keeps (the reference for narrow rows and for the tests).
 #[inline(always)]
 fn value(
-    head: Head<'_>,
+    head: CostHead<'_>,
     x: &[f32],
     (levels, rows, cols): (usize, usize, usize),
     (l, y, i): (usize, usize, usize),
@@ -211,7 +211,7 @@ fn value(
 /// read begins, or `None` off the volume.
 #[inline(always)]
 fn row_chunks<const R: usize>(
-    head: Head<'_>,
+    head: CostHead<'_>,
     x: &[f32],
     cols: usize,
     dst: &mut [f32],
@@ -288,7 +288,7 @@ mod tests {
             let (l, r, q) = dims;
             let x = lcg(1, c * l * r * q);
             let w = lcg(2, c * 27);
-            let head = Head::new(&w, 0.25).unwrap();
+            let head = CostHead::new(&w, 0.25).unwrap();
             let mut out = vec![0.0f32; l * r * q];
             head.run(&x, dims, 0..l, &mut out).unwrap();
             for (i, (a, b)) in out.iter().zip(naive(&x, &w, 0.25, dims)).enumerate() {
@@ -305,7 +305,7 @@ mod tests {
             let (l, r, q) = dims;
             let x = lcg(7, c * l * r * q);
             let w = lcg(8, c * 27);
-            let head = Head::new(&w, -0.2).unwrap();
+            let head = CostHead::new(&w, -0.2).unwrap();
             let mut out = vec![0.0f32; l * r * q];
             head.run(&x, dims, 0..l, &mut out).unwrap();
             for (n, &got) in out.iter().enumerate() {
@@ -320,7 +320,7 @@ mod tests {
         let (c, levels, rows, cols) = (3, 4, 6, 70);
         let x = lcg(5, c * levels * rows * cols);
         let w = lcg(6, c * 27);
-        let head = Head::new(&w, 0.3).unwrap();
+        let head = CostHead::new(&w, 0.3).unwrap();
         let start = |l, y, c, dz, dy| row_start((levels, rows, cols), c, (l, y), (dz, dy));
         for (l, y0) in [(0, 0), (1, 1), (3, 2)] {
             let mut grouped = vec![0.0f32; ROWS * cols];
@@ -338,7 +338,7 @@ mod tests {
         let dims = (7, 5, 19);
         let x = lcg(3, 4 * 7 * 5 * 19);
         let w = lcg(4, 4 * 27);
-        let head = Head::new(&w, -0.1).unwrap();
+        let head = CostHead::new(&w, -0.1).unwrap();
         let mut whole = vec![0.0f32; 7 * 95];
         head.run(&x, dims, 0..7, &mut whole).unwrap();
         let mut banded = vec![0.0f32; 7 * 95];
@@ -351,10 +351,10 @@ mod tests {
     #[test]
     fn refuses_bad_shapes_and_values() {
         let w = [0.0f32; 27];
-        assert!(matches!(Head::new(&w[..26], 0.0), Err(Error::Dimensions(_))));
-        assert!(matches!(Head::new(&[], 0.0), Err(Error::Dimensions(_))));
-        assert!(matches!(Head::new(&w, f32::NAN), Err(Error::NonFinite(_))));
-        let head = Head::new(&w, 0.0).unwrap();
+        assert!(matches!(CostHead::new(&w[..26], 0.0), Err(Error::Dimensions(_))));
+        assert!(matches!(CostHead::new(&[], 0.0), Err(Error::Dimensions(_))));
+        assert!(matches!(CostHead::new(&w, f32::NAN), Err(Error::NonFinite(_))));
+        let head = CostHead::new(&w, 0.0).unwrap();
         let x = [0.0f32; 24];
         let mut out = [0.0f32; 24];
         assert!(matches!(
