@@ -2,7 +2,7 @@
 //! Everything is validated before use: format, files, checksums, sizes, the bias table.
 
 use crate::error::{Error, Result};
-use crate::graph::{int8_file, Precision};
+use crate::precision::{int8_file, Precision};
 use dv_core::config::{Config, Preset};
 use dv_core::volume::Recipe;
 use serde::Deserialize;
@@ -119,7 +119,7 @@ pub struct Manifest {
     #[serde(default)]
     pub trained_iterations: u64,
     /// Padded `[width, height]`s an NNEF bundle's graphs are fixed to (one graph file per size,
-    /// see [`crate::graph::sized_file`]); empty for ONNX bundles, which plan any size.
+    /// see [`crate::precision::sized_file`]); empty for ONNX bundles, which plan any size.
     #[serde(default)]
     pub sizes: Vec<[usize; 2]>,
     /// Input normalisation.
@@ -350,7 +350,7 @@ impl Bundle {
                 named.push(spec.file.clone());
             }
             for &[w, h] in &manifest.sizes {
-                named.push(crate::graph::sized_file(&spec.file, w, h));
+                named.push(crate::precision::sized_file(&spec.file, w, h));
             }
         }
         for file in &named {

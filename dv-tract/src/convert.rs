@@ -3,8 +3,9 @@
 
 use crate::bundle::{hex, Bundle};
 use crate::error::{Error, Result};
-use crate::graph::{int8_file, sized_file, Graph, NNEF_EXT};
+use crate::graph::Graph;
 use crate::pipeline::{input_shapes, padded, MAX_SIDE, MIN_SIDE};
+use crate::precision::{int8_file, sized_file, NNEF_EXT};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 

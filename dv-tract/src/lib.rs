@@ -18,12 +18,16 @@
 //! ```
 
 pub mod alloc;
+mod bands;
 pub mod bundle;
 #[cfg(feature = "onnx")]
 pub mod convert;
 pub mod error;
-pub mod graph;
+mod graph;
+mod peel;
 pub mod pipeline;
+pub mod precision;
+mod run;
 pub mod warm;
 
 pub use bundle::{Bundle, Manifest, LEVELS};
@@ -31,6 +35,6 @@ pub use bundle::{Bundle, Manifest, LEVELS};
 pub use convert::to_nnef;
 pub use dv_core;
 pub use error::{Error, Result};
-pub use graph::Precision;
 pub use pipeline::{Image, Limit, Options, Output, Pipeline, Step, Timings};
+pub use precision::Precision;
 pub use warm::WarmStart;
