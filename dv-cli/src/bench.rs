@@ -163,7 +163,7 @@ fn child(a: &BenchArgs) -> Result<ExitCode> {
         "frame_ms": stage(&|t| ms(t.total)),
         "peak_rss_mb": peak_rss_mb(),
         "retain": a.model.retain.to_string(),
-        "retain_budget_mb": crate::retain_budget() >> 20,
+        "retain_budget_mb": crate::GLOBAL.budget() >> 20,
     });
     println!("{v}");
     Ok(ExitCode::SUCCESS)

@@ -18,36 +18,23 @@ use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use std::process::ExitCode;
 
 /// Freed blocks kept for the next frame's identical tensors (dv_tract::alloc): none until a
-/// command sets its `--retain` budget ([`retain`]).
+/// pipeline applies its memory policy (`--retain`, `run::ModelArgs::pipeline`).
 const RETAIN_BYTES: usize = 0;
 
-/// Sets the allocator's budget of retained bytes, freeing retained blocks past it.
-pub(crate) fn retain(bytes: usize) {
-    GLOBAL.set_budget(bytes);
-    GLOBAL.trim_to(bytes);
-}
-
-/// The allocator's budget of retained bytes now.
-pub(crate) fn retain_budget() -> usize {
-    GLOBAL.budget()
-}
-
-/// Turns the allocator's huge pages for fresh large blocks on or off. Never on over mimalloc
-/// (the static x86_64 build), which keeps freed large blocks mapped for reuse
+/// Whether the global allocator keeps freed large ranges mapped for reuse (mimalloc, the
+/// static x86_64 build): huge pages stay off over it
 /// (`dv_tract::alloc::RetainLarge::set_huge_pages`).
-pub(crate) fn huge_pages(on: bool) {
-    GLOBAL.set_huge_pages(on && !cfg!(all(target_env = "musl", target_arch = "x86_64")));
-}
+pub(crate) const ALLOCATOR_REUSES_RANGES: bool = cfg!(all(target_env = "musl", target_arch = "x86_64"));
 
 // The static x86_64 build: musl's malloc is slow for tract's per-op buffers (see Cargo.toml).
 #[cfg(all(target_env = "musl", target_arch = "x86_64"))]
 #[global_allocator]
-static GLOBAL: dv_tract::alloc::RetainLarge<mimalloc::MiMalloc> =
+pub(crate) static GLOBAL: dv_tract::alloc::RetainLarge<mimalloc::MiMalloc> =
     dv_tract::alloc::RetainLarge::new(mimalloc::MiMalloc, RETAIN_BYTES);
 
 #[cfg(not(all(target_env = "musl", target_arch = "x86_64")))]
 #[global_allocator]
-static GLOBAL: dv_tract::alloc::RetainLarge<std::alloc::System> =
+pub(crate) static GLOBAL: dv_tract::alloc::RetainLarge<std::alloc::System> =
     dv_tract::alloc::RetainLarge::new(std::alloc::System, RETAIN_BYTES);
 
 /// Stereo depth with DiffuVolume: a diffusion-model filter over the cost volume of a small

@@ -8,7 +8,7 @@ use dv_tract::bundle::{ablated_name, steps_name};
 use dv_tract::dv_core::config::{Config, Preset};
 use dv_tract::pipeline::{MAX_SIDE, MIN_SIDE};
 use dv_tract::warm::Start;
-use dv_tract::{Bundle, Image, Limit, Options, Output, Pipeline, Precision, WarmStart};
+use dv_tract::{Bundle, Image, Limit, MemoryPolicy, Options, Output, Pipeline, Precision, WarmStart};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -123,9 +123,6 @@ pub fn parse_retain(s: &str) -> Result<Retain, String> {
         .map(Retain::Mb)
         .map_err(|_| format!("`{s}` is neither `auto` nor a whole number of MB"))
 }
-
-/// Whether frames set their own retain budget (`--retain auto`).
-static AUTO_RETAIN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// Parses a positive, finite number of milliseconds.
 fn parse_deadline(s: &str) -> Result<f64, String> {
@@ -292,21 +289,25 @@ impl ModelArgs {
 
     /// A pipeline for the bundle with these options.
     pub fn pipeline(&self, bundle: Bundle, keep_steps: bool) -> Result<Pipeline> {
-        let (auto, mb) = match self.retain {
-            Retain::Auto => (true, 0), // set per frame, once its size is known
-            Retain::Mb(mb) => (false, mb),
+        let memory = MemoryPolicy {
+            limit_mb: self.memory_limit,
+            lean_heap: !self.keep_heap,
+            retain: match self.retain {
+                Retain::Auto => dv_tract::Retain::Auto {
+                    peak: AUTO_PEAK_MB << 20,
+                },
+                Retain::Mb(mb) => dv_tract::Retain::Bytes(mb.saturating_mul(1 << 20)),
+            },
+            // Not with the kept heap: glibc then serves large blocks from a heap it reuses.
+            huge_pages: !self.small_pages && !self.keep_heap && !crate::ALLOCATOR_REUSES_RANGES,
+            allocator: Some(&crate::GLOBAL),
         };
-        AUTO_RETAIN.store(auto, std::sync::atomic::Ordering::Relaxed);
-        crate::retain(mb.saturating_mul(1 << 20));
-        // Not with the kept heap: glibc then serves large blocks from a heap it reuses.
-        crate::huge_pages(!self.small_pages && !self.keep_heap);
         let options = Options {
-            memory_limit_mb: self.memory_limit,
+            memory,
             keep_steps,
             precision: self.precision,
             threads: self.threads as usize,
             layers_in_graph: self.layers_in_graph,
-            lean_heap: !self.keep_heap,
         };
         Pipeline::new(bundle, options).context("cannot prepare the model")
     }
@@ -345,9 +346,6 @@ pub fn frame_from(
     limit: Limit,
     prior: Option<&[f32]>,
 ) -> Result<Output> {
-    if AUTO_RETAIN.load(std::sync::atomic::Ordering::Relaxed) {
-        crate::retain(p.retain_budget(left.width, left.height, AUTO_PEAK_MB << 20));
-    }
     let l = Image::new(left.width, left.height, &left.data);
     let r = Image::new(right.width, right.height, &right.data);
     Ok(match method {

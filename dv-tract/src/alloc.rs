@@ -331,6 +331,33 @@ pub fn map_large_blocks(bytes: usize) -> bool {
     }
 }
 
+/// The knobs of a [`RetainLarge`] that a [`MemoryPolicy`](crate::pipeline::MemoryPolicy)
+/// turns, whatever allocator it wraps: the binary that owns the process's global allocator
+/// hands the pipeline a reference to it.
+pub trait Retainer: Sync {
+    /// [`RetainLarge::set_budget`], then [`RetainLarge::trim_to`] the new budget.
+    fn retain(&self, bytes: usize);
+    /// [`RetainLarge::budget`].
+    fn budget(&self) -> usize;
+    /// [`RetainLarge::set_huge_pages`].
+    fn huge_pages(&self, on: bool);
+}
+
+impl<A: GlobalAlloc + Sync> Retainer for RetainLarge<A> {
+    fn retain(&self, bytes: usize) {
+        self.set_budget(bytes);
+        self.trim_to(bytes);
+    }
+
+    fn budget(&self) -> usize {
+        RetainLarge::budget(self)
+    }
+
+    fn huge_pages(&self, on: bool) {
+        self.set_huge_pages(on);
+    }
+}
+
 impl<A: GlobalAlloc> RetainLarge<A> {
     /// Frees every retained block back to the inner allocator (e.g. after the last frame of
     /// a size, to return the memory to the OS).

@@ -35,6 +35,6 @@ pub use bundle::{Bundle, Manifest, LEVELS};
 pub use convert::to_nnef;
 pub use dv_core;
 pub use error::{Error, Result};
-pub use pipeline::{Image, Limit, Options, Output, Pipeline, Step, Timings};
+pub use pipeline::{Image, Limit, MemoryPolicy, Options, Output, Pipeline, Retain, Step, Timings};
 pub use precision::Precision;
 pub use warm::WarmStart;

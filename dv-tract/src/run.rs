@@ -17,7 +17,7 @@ pub(crate) fn run(
 ) -> Result<TVec<TValue>> {
     if trim_heap {
         // The previous run's freed tensors lie in holes glibc keeps resident; the next run's
-        // peak would stack on them (`Options::lean_heap`).
+        // peak would stack on them (`MemoryPolicy::lean_heap`).
         crate::alloc::trim_heap();
     }
     let go = || plan.run(inputs).map_err(|e| graph_err(file, e));

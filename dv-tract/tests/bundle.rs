@@ -174,7 +174,10 @@ fn bad_inputs_are_refused_before_work() {
     let mut p = Pipeline::new(
         Bundle::load(shipped()).unwrap(),
         Options {
-            memory_limit_mb: 64,
+            memory: dv_tract::MemoryPolicy {
+                limit_mb: 64,
+                ..Default::default()
+            },
             ..Options::default()
         },
     )

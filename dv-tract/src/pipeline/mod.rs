@@ -103,8 +103,16 @@ impl Pipeline {
                 options.threads
             )));
         }
-        if options.lean_heap {
+        if options.memory.lean_heap {
             crate::alloc::map_large_blocks(LEAN_HEAP_MMAP_BYTES);
+        }
+        if let Some(a) = options.memory.allocator {
+            a.huge_pages(options.memory.huge_pages);
+            // `Auto` sets its budget per frame, once the frame's size is known.
+            a.retain(match options.memory.retain {
+                Retain::Bytes(b) => b,
+                Retain::Auto { .. } => 0,
+            });
         }
         let g = bundle.manifest().graphs.clone();
         if options.precision == Precision::Int8 && bundle.int8_graphs().is_empty() {
@@ -204,12 +212,12 @@ impl Pipeline {
         }
         let (pw, ph) = self.padded_size(w, h);
         let need = self.memory_estimate(pw, ph);
-        if need > self.options.memory_limit_mb << 20 {
+        if need > self.options.memory.limit_mb << 20 {
             return Err(Error::MemoryLimit {
                 width: pw,
                 height: ph,
                 needed_mb: need >> 20,
-                limit_mb: self.options.memory_limit_mb,
+                limit_mb: self.options.memory.limit_mb,
             });
         }
         Ok((pw, ph))
@@ -284,7 +292,7 @@ impl Pipeline {
                 .collect()
         });
         let out = if through.is_some() {
-            if self.options.lean_heap {
+            if self.options.memory.lean_heap {
                 // What `graph::run` does first: the last frame's freed heap back to the OS.
                 crate::alloc::trim_heap();
             }
@@ -294,7 +302,13 @@ impl Pipeline {
                 graph::input(&planned.plan, 0, &shape, left)?.into(),
                 graph::input(&planned.plan, 1, &shape, right)?.into()
             ];
-            graph::run(&planned.plan, file, &self.executor, inputs, self.options.lean_heap)?
+            graph::run(
+                &planned.plan,
+                file,
+                &self.executor,
+                inputs,
+                self.options.memory.lean_heap,
+            )?
         };
         let v = &self.bundle.manifest().volume;
         let (h, w) = (ph / 4, pw / 4);
@@ -319,9 +333,9 @@ impl Pipeline {
                 .collect::<Result<Vec<_>>>()?,
         };
         let mut steps = run_convs(convs, &plan_out, self.options.threads)?;
-        if self.options.lean_heap {
+        if self.options.memory.lean_heap {
             // The steps' freed buffers lie in heap holes glibc keeps resident, under the
-            // volume and the sampler's peak (`Options::lean_heap`).
+            // volume and the sampler's peak (`MemoryPolicy::lean_heap`).
             crate::alloc::trim_heap();
         }
         for (i, map) in maps.iter_mut().enumerate() {
@@ -375,7 +389,7 @@ impl Pipeline {
             agg_file: &self.aggregator.file,
             executor: &self.executor,
             threads: self.options.threads,
-            lean_heap: self.options.lean_heap,
+            lean_heap: self.options.memory.lean_heap,
             shape: [1, channels, LEVELS, grid.h(), grid.w()],
             base_time: Duration::ZERO,
             passes: Vec::new(),
@@ -414,6 +428,9 @@ impl Pipeline {
     /// Checks the pair, plans, pads, normalises, encodes and builds the f16 volume.
     fn front(&mut self, left: &Image<'_>, right: &Image<'_>, timings: &mut Timings) -> Result<Front> {
         let (pw, ph) = self.check_inputs(left, right)?;
+        if let (Some(a), Retain::Auto { peak }) = (self.options.memory.allocator, self.options.memory.retain) {
+            a.retain(self.retain_budget(left.width, left.height, peak));
+        }
         timings.plan = self.ensure_plans(pw, ph)?;
         let t0 = Instant::now();
         let (l, r) = (self.prepare(left, pw, ph), self.prepare(right, pw, ph));

@@ -1,6 +1,8 @@
 //! The pipeline's public types: its options and limits, a frame's input, output and timings.
 
+use crate::alloc::Retainer;
 use crate::precision::Precision;
+use std::fmt;
 
 use std::time::{Duration, Instant};
 
@@ -25,8 +27,8 @@ impl<'a> Image<'a> {
 /// Runtime options.
 #[derive(Debug, Clone)]
 pub struct Options {
-    /// Refuse frames whose estimated working memory exceeds this many MB.
-    pub memory_limit_mb: usize,
+    /// How the pipeline uses memory.
+    pub memory: MemoryPolicy,
     /// Keep every step's disparity in the output.
     pub keep_steps: bool,
     /// Graph precision.
@@ -38,6 +40,17 @@ pub struct Options {
     /// `dv_kernels::pointwise` and a stride-2 3×3×3 one (with the stride-1 ones behind it) by
     /// `dv_kernels::conv3d` (same result within f32 rounding; for comparisons).
     pub layers_in_graph: bool,
+}
+
+/// How the pipeline uses memory between and within frames: the one place its memory choices
+/// live (DESIGN.md §2), set by whoever owns the process's allocator — the `dv` binary from
+/// its flags. The defaults suit a library user without a [`RetainLarge`] allocator.
+///
+/// [`RetainLarge`]: crate::alloc::RetainLarge
+#[derive(Clone, Copy)]
+pub struct MemoryPolicy {
+    /// Refuse frames whose estimated working memory exceeds this many MB.
+    pub limit_mb: usize,
     /// Keep peak RSS near the live heap: [`Pipeline::new`] has the C heap map blocks of 2 MB
     /// and more straight from the OS ([`crate::alloc::map_large_blocks`], process-wide) and
     /// each graph run starts by handing free heap pages back ([`crate::alloc::trim_heap`]).
@@ -45,9 +58,60 @@ pub struct Options {
     /// stacks on them (640×480, 1 thread: 127 instead of 163 MB, frames within a few %). No
     /// effect where the C library has neither call (musl: the static builds).
     pub lean_heap: bool,
+    /// Freed large blocks the allocator keeps for the next pass's identical tensors.
+    pub retain: Retain,
+    /// Fresh blocks of 2 MB and more ask the kernel for transparent huge pages
+    /// ([`RetainLarge::set_huge_pages`]): most of a frame's page faults saved. Leave it off
+    /// over an allocator that keeps freed ranges mapped for reuse (mimalloc) or with the kept
+    /// heap (`lean_heap: false`, glibc then serves large blocks from a heap it reuses).
+    ///
+    /// [`RetainLarge::set_huge_pages`]: crate::alloc::RetainLarge::set_huge_pages
+    pub huge_pages: bool,
+    /// The process's global allocator when it is a [`RetainLarge`]: `retain` and `huge_pages`
+    /// act on it (without one they do nothing).
+    ///
+    /// [`RetainLarge`]: crate::alloc::RetainLarge
+    pub allocator: Option<&'static dyn Retainer>,
 }
 
-/// The C heap's mmap threshold under [`Options::lean_heap`]: fixed, so glibc stops raising
+/// How many freed large blocks the allocator keeps ([`MemoryPolicy::retain`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Retain {
+    /// At most this many bytes (0: none).
+    Bytes(usize),
+    /// For each frame, as many bytes as keep its estimated peak under `peak` bytes
+    /// ([`Pipeline::retain_budget`](crate::Pipeline::retain_budget)).
+    Auto {
+        /// The process's peak to stay under, in bytes.
+        peak: usize,
+    },
+}
+
+impl Default for MemoryPolicy {
+    fn default() -> Self {
+        MemoryPolicy {
+            limit_mb: 1024,
+            lean_heap: true,
+            retain: Retain::Bytes(0),
+            huge_pages: false,
+            allocator: None,
+        }
+    }
+}
+
+impl fmt::Debug for MemoryPolicy {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("MemoryPolicy")
+            .field("limit_mb", &self.limit_mb)
+            .field("lean_heap", &self.lean_heap)
+            .field("retain", &self.retain)
+            .field("huge_pages", &self.huge_pages)
+            .field("allocator", &self.allocator.map(|_| "RetainLarge"))
+            .finish()
+    }
+}
+
+/// The C heap's mmap threshold under [`MemoryPolicy::lean_heap`]: fixed, so glibc stops raising
 /// it (and its trim threshold with it) after large frees, and low, so tract's per-run tensors
 /// of a few MB (at 640×480 its 8.4 MB `Pad` outputs) are mapped and unmapped whole instead
 /// of fragmenting the heap (640×480, peak RSS on one / two threads: 32 MB gave 147–167 /
@@ -66,12 +130,11 @@ pub const MAX_THREADS: usize = 256;
 impl Default for Options {
     fn default() -> Self {
         Options {
-            memory_limit_mb: 1024,
+            memory: MemoryPolicy::default(),
             keep_steps: false,
             precision: Precision::F32,
             threads: 1,
             layers_in_graph: false,
-            lean_heap: true,
         }
     }
 }
