@@ -45,9 +45,14 @@ fn limits() -> image::Limits {
     l
 }
 
-fn decode(path: &Path) -> Result<image::DynamicImage> {
-    let mut reader = image::ImageReader::open(path)
-        .with_context(|| format!("cannot open {}", path.display()))?
+/// Decodes an image file's bytes: its format from its content, else from `path`'s extension;
+/// sides above [`MAX_SIDE`] and decodes above 1 GiB refused before they are allocated.
+fn decode(path: &Path, bytes: &[u8]) -> Result<image::DynamicImage> {
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes));
+    if let Ok(f) = image::ImageFormat::from_path(path) {
+        reader.set_format(f);
+    }
+    let mut reader = reader
         .with_guessed_format()
         .with_context(|| format!("cannot read {}", path.display()))?;
     if reader.format().is_none() {
@@ -61,7 +66,13 @@ fn decode(path: &Path) -> Result<image::DynamicImage> {
 
 /// Reads a PNG / JPEG / PPM / PGM as RGB8 (grayscale replicated, alpha dropped, 16-bit scaled).
 pub fn read_rgb(path: &Path) -> Result<Rgb> {
-    let img = decode(path)?.to_rgb8();
+    let bytes = std::fs::read(path).with_context(|| format!("cannot open {}", path.display()))?;
+    parse_rgb(path, &bytes)
+}
+
+/// [`read_rgb`] on a file's bytes (`path` names it in errors and hints its format).
+pub fn parse_rgb(path: &Path, bytes: &[u8]) -> Result<Rgb> {
+    let img = decode(path, bytes)?.to_rgb8();
     Ok(Rgb {
         width: img.width() as usize,
         height: img.height() as usize,
@@ -73,10 +84,15 @@ pub fn read_rgb(path: &Path) -> Result<Rgb> {
 /// KITTI 16-bit PNG (`value / 256`, 0 unknown → NaN).
 pub fn read_disparity(path: &Path) -> Result<Map> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    parse_disparity(path, &bytes)
+}
+
+/// [`read_disparity`] on a file's bytes (`path` names it in errors and hints its format).
+pub fn parse_disparity(path: &Path, bytes: &[u8]) -> Result<Map> {
     if bytes.starts_with(b"P") && (bytes.get(1) == Some(&b'f') || bytes.get(1) == Some(&b'F')) {
-        return parse_pfm(&bytes).with_context(|| format!("{}: bad PFM", path.display()));
+        return parse_pfm(bytes).with_context(|| format!("{}: bad PFM", path.display()));
     }
-    let img = decode(path)?;
+    let img = decode(path, bytes)?;
     let img = match img {
         image::DynamicImage::ImageLuma16(g) => g,
         _ => bail!("{}: a disparity PNG must be 16-bit grayscale (KITTI)", path.display()),

@@ -6,15 +6,15 @@ mod datasets;
 mod embedded;
 mod eval;
 mod infer;
-mod io;
-mod metric;
 mod model;
+mod progress;
 mod run;
 mod sequence;
 #[cfg(unix)]
 mod signals;
 
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
+use dv_cli::{io, metric};
 use std::process::ExitCode;
 
 /// Freed blocks kept for the next frame's identical tensors (dv_tract::alloc): none until a

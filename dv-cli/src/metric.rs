@@ -122,6 +122,11 @@ fn ext(p: &Path) -> Option<String> {
 /// Reads a calibration file: stereodemo's JSON, or OpenCV FileStorage YAML or XML.
 pub fn load(path: &Path, baseline_scale: f64) -> Result<Calib> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read calibration {}", path.display()))?;
+    parse(path, &text, baseline_scale)
+}
+
+/// [`load`] on a calibration file's text (`path` names it in errors).
+pub fn parse(path: &Path, text: &str, baseline_scale: f64) -> Result<Calib> {
     let at = |e: anyhow::Error| anyhow!("calibration {}: {e}", path.display());
     if !(baseline_scale.is_finite() && baseline_scale > 0.0) {
         bail!("--baseline-scale must be positive");

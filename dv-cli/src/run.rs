@@ -3,14 +3,13 @@
 
 use crate::embedded;
 use crate::io::Rgb;
+use crate::progress::Progress;
 use anyhow::{bail, Context, Result};
 use dv_tract::bundle::{ablated_name, steps_name};
 use dv_tract::dv_core::config::{Config, Preset};
 use dv_tract::pipeline::{MAX_SIDE, MIN_SIDE};
 use dv_tract::warm::Start;
 use dv_tract::{Bundle, Image, Limit, MemoryPolicy, Options, Output, Pipeline, Precision, WarmStart};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -357,27 +356,14 @@ pub fn frame_from(
     })
 }
 
-/// A progress bar on stderr when it is a terminal, else hidden.
-pub fn progress(len: u64) -> ProgressBar {
-    let bar = ProgressBar::new(len);
-    if std::io::stderr().is_terminal() {
-        bar.set_style(
-            ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed} < {eta}]")
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-    } else {
-        bar.set_draw_target(ProgressDrawTarget::hidden());
-    }
-    bar
+/// A progress line on stderr when it is a terminal, else nothing.
+pub fn progress(len: u64) -> Progress {
+    Progress::new(len)
 }
 
-/// Prints a line on stdout above the progress bar.
-pub fn say(bar: &ProgressBar, line: String) {
-    if bar.is_hidden() {
-        println!("{line}");
-    } else {
-        bar.println(line);
-    }
+/// Prints a line on stdout above the progress line.
+pub fn say(bar: &Progress, line: String) {
+    bar.println(&line);
 }
 
 /// `--warm-start` over a stream of frames (DESIGN.md §1.8): decides each frame's start and

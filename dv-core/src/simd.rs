@@ -3,7 +3,7 @@
 //! `dv-kernels`' register tiles (which match on [`level`]).
 //!
 //! Every copy of a kernel sums in one order, so each level gives the same bits: the wider
-//! instruction sets only widen the vectors (DESIGN.md §5, determinism).
+//! instruction sets only widen the vectors (DESIGN.md §7, determinism).
 
 /// The widest instruction set the hot loops may use on this CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -144,6 +144,11 @@ pub struct Bundle {
     default: Config,
 }
 
+/// The SHA-256 of `data` in lower-case hex, as `model.toml`'s `sha256` table writes it.
+pub fn sha256_hex(data: &[u8]) -> String {
+    hex(&Sha256::digest(data))
+}
+
 pub(crate) fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
