@@ -14,7 +14,7 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 /// The targets, by name.
-pub const TARGETS: [&str; 7] = [
+pub const TARGETS: [&str; 8] = [
     "pfm",
     "image",
     "disparity",
@@ -22,6 +22,7 @@ pub const TARGETS: [&str; 7] = [
     "bundle_archive",
     "bundle_manifest",
     "graph",
+    "nnef_graph",
 ];
 
 /// Runs target `name` on `data`: whether the parser accepted it; `Err` only for an unknown
@@ -35,6 +36,7 @@ pub fn run(name: &str, data: &[u8]) -> Result<bool, String> {
         "bundle_archive" => bundle_archive(data),
         "bundle_manifest" => bundle_manifest(data),
         "graph" => graph(data),
+        "nnef_graph" => nnef_graph(data),
         _ => return Err(format!("unknown target `{name}` (targets: {})", TARGETS.join(", "))),
     })
 }
@@ -74,20 +76,57 @@ pub fn bundle_archive(data: &[u8]) -> bool {
     dv_tract::Bundle::from_bytes(data).is_ok()
 }
 
-/// The shipped bundle's files (`models/bundle`), read once.
-fn shipped() -> &'static BTreeMap<String, Vec<u8>> {
-    static FILES: OnceLock<BTreeMap<String, Vec<u8>>> = OnceLock::new();
-    FILES.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/bundle");
-        let mut files = BTreeMap::new();
-        for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
-            if let (Some(name), Ok(bytes)) = (entry.file_name().to_str(), std::fs::read(entry.path())) {
+/// The files of the shipped bundle `models/<dir>` whose names pass `keep`.
+fn read_bundle(dir: &str, keep: impl Fn(&str) -> bool) -> BTreeMap<String, Vec<u8>> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models").join(dir);
+    let mut files = BTreeMap::new();
+    for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+        if let (Some(name), Ok(bytes)) = (entry.file_name().to_str(), std::fs::read(entry.path())) {
+            if keep(name) {
                 files.insert(name.to_string(), bytes);
             }
         }
-        files
+    }
+    files
+}
+
+/// The shipped bundle's files (`models/bundle`), read once.
+fn shipped() -> &'static BTreeMap<String, Vec<u8>> {
+    static FILES: OnceLock<BTreeMap<String, Vec<u8>>> = OnceLock::new();
+    FILES.get_or_init(|| read_bundle("bundle", |_| true))
+}
+
+/// The shipped NNEF bundle (`models/bundle-nnef`) cut to its 320×128 graphs (three to parse
+/// a run, not nine), with the base aggregator's archive unpacked: `model.toml`, the other
+/// files, and that archive's entries.
+type NnefParts = (String, BTreeMap<String, Vec<u8>>, Vec<(String, Vec<u8>)>);
+
+fn shipped_nnef() -> &'static NnefParts {
+    static PARTS: OnceLock<NnefParts> = OnceLock::new();
+    PARTS.get_or_init(|| {
+        let mut files = read_bundle("bundle-nnef", |n| !n.ends_with(".nnef.tgz") || n.contains(".320x128."));
+        let toml = files
+            .remove("model.toml")
+            .map(|t| String::from_utf8_lossy(&t).into_owned())
+            .unwrap_or_default();
+        let toml = toml.replace("sizes = [[320, 128], [640, 480], [1280, 720]]", "sizes = [[320, 128]]");
+        let mut entries = Vec::new();
+        if let Some(tgz) = files.remove(BASE_NNEF) {
+            let mut ar = tar::Archive::new(flate2::read::GzDecoder::new(tgz.as_slice()));
+            for mut e in ar.entries().into_iter().flatten().flatten() {
+                let name = e.path().map(|p| p.to_string_lossy().into_owned()).unwrap_or_default();
+                let mut data = Vec::new();
+                if std::io::Read::read_to_end(&mut e, &mut data).is_ok() {
+                    entries.push((name, data));
+                }
+            }
+        }
+        (toml, files, entries)
     })
 }
+
+/// The NNEF base aggregator that [`nnef_graph`] rewrites.
+const BASE_NNEF: &str = "base_aggregator.320x128.nnef.tgz";
 
 /// The shipped bundle with `model.toml` (formats, sizes, presets, checksums) replaced by `data`
 /// and, when it names one, its `b(t)` table checked against the shipped `time_bias.bin`.
@@ -112,6 +151,45 @@ pub fn graph(data: &[u8]) -> bool {
     let toml = toml.replace(&old_sum, &new_sum);
     files.insert("model.toml".into(), toml.into_bytes());
     files.insert("base_aggregator.onnx".into(), data.to_vec());
+    dv_tract::Bundle::from_files(files)
+        .and_then(|bundle| dv_tract::Pipeline::new(bundle, dv_tract::Options::default()))
+        .is_ok()
+}
+
+/// The shipped NNEF bundle (320×128 graphs) with its base aggregator's `graph.nnef` text
+/// replaced by `data` (the archive rebuilt, its checksum updated), through `Pipeline::new`:
+/// tract-nnef parses it, `dv-tract` checks its interface.
+pub fn nnef_graph(data: &[u8]) -> bool {
+    let (toml, files, entries) = shipped_nnef();
+    let mut tarred = tar::Builder::new(Vec::new());
+    for (name, bytes) in entries {
+        let body: &[u8] = if name.ends_with("graph.nnef") { data } else { bytes };
+        let mut header = tar::Header::new_ustar();
+        header.set_size(body.len() as u64);
+        header.set_mode(0o644);
+        header.set_cksum();
+        if tarred.append_data(&mut header, name, body).is_err() {
+            return false;
+        }
+    }
+    let Ok(tarred) = tarred.into_inner() else { return false };
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::none());
+    if std::io::Write::write_all(&mut gz, &tarred).is_err() {
+        return false;
+    }
+    let Ok(tgz) = gz.finish() else { return false };
+    let Some(old) = std::fs::read(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../models/bundle-nnef")
+            .join(BASE_NNEF),
+    )
+    .ok() else {
+        return false;
+    };
+    let toml = toml.replace(&sha256_hex(&old), &sha256_hex(&tgz));
+    let mut files = files.clone();
+    files.insert("model.toml".into(), toml.into_bytes());
+    files.insert(BASE_NNEF.into(), tgz);
     dv_tract::Bundle::from_files(files)
         .and_then(|bundle| dv_tract::Pipeline::new(bundle, dv_tract::Options::default()))
         .is_ok()

@@ -14,7 +14,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 /// Counts live and peak heap bytes, so that a run's peak can be checked.
@@ -22,6 +22,8 @@ struct Counting;
 
 static LIVE: AtomicUsize = AtomicUsize::new(0);
 static PEAK: AtomicUsize = AtomicUsize::new(0);
+/// Whether a target is running (its panics are findings, not printed).
+static IN_TARGET: AtomicBool = AtomicBool::new(false);
 
 // SAFETY: forwards to `System`, only counting.
 #[allow(unsafe_code)]
@@ -231,7 +233,9 @@ fn finding(target: &str, data: &[u8], timeout: Duration) -> Option<String> {
     let before = LIVE.load(Ordering::Relaxed);
     PEAK.store(before, Ordering::Relaxed);
     let t0 = Instant::now();
+    IN_TARGET.store(true, Ordering::Relaxed);
     let r = std::panic::catch_unwind(|| dv_fuzz::run(target, data));
+    IN_TARGET.store(false, Ordering::Relaxed);
     let (took, peak) = (t0.elapsed(), PEAK.load(Ordering::Relaxed).saturating_sub(before));
     match r {
         Err(_) => Some("panic".into()),
@@ -250,8 +254,13 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    // Panics are findings, reported once each below; the default hook would print each.
-    std::panic::set_hook(Box::new(|_| {}));
+    // A target's panics are findings, reported once each below; any other panic is printed.
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !IN_TARGET.load(Ordering::Relaxed) {
+            default_hook(info);
+        }
+    }));
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut total = 0;
     for target in &args.targets {
@@ -260,7 +269,10 @@ fn main() -> ExitCode {
         if seeds.is_empty() {
             seeds.push(vec![]);
         }
-        let mut rng = Rng(args.seed ^ target.bytes().fold(0, |h, b| h * 31 + u64::from(b)));
+        let mut rng = Rng(args.seed
+            ^ target
+                .bytes()
+                .fold(0u64, |h, b| h.wrapping_mul(31).wrapping_add(u64::from(b))));
         let (mut found, mut slowest, t0) = (0, Duration::ZERO, Instant::now());
         let execs = seeds.len() as u64 + args.execs;
         for i in 0..execs {

@@ -1,0 +1,5 @@
+//! `dv_fuzz::bundle_manifest` under libFuzzer.
+#![no_main]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    dv_fuzz::bundle_manifest(data);
+});
