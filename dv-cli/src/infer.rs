@@ -4,12 +4,30 @@ use crate::colormap;
 use crate::embedded;
 use crate::io::{self, Map, Outputs, Rgb};
 use crate::metric::{self, Calib, CalibArgs};
+use crate::report;
 use crate::run::{self, ModelArgs};
-use crate::sequence;
 use anyhow::{bail, Context, Result};
 use dv_tract::dv_core::metrics::evaluate;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+
+/// The file type of a sequence's disparity, uncertainty and depth files.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ext {
+    /// Float PFM (disparity and uncertainty in pixels, depth in metres).
+    Pfm,
+    /// 16-bit PNG (disparity x 256 as KITTI, depth in millimetres).
+    Png,
+}
+
+impl Ext {
+    pub(crate) fn name(self) -> &'static str {
+        match self {
+            Ext::Pfm => "pfm",
+            Ext::Png => "png",
+        }
+    }
+}
 
 /// Colour-map options.
 #[derive(clap::Args, Debug, Clone)]
@@ -86,7 +104,7 @@ pub struct InferArgs {
     /// Sequence mode: the file type of the disparity, uncertainty and depth files (pfm: float;
     /// png: 16-bit, disparity x 256 or depth in mm)
     #[arg(long, value_enum, default_value = "pfm")]
-    pub ext: sequence::Ext,
+    pub ext: Ext,
     /// Print a JSON summary on stdout (per-frame latency, DDIM steps run, failures)
     #[arg(long)]
     pub json: bool,
@@ -299,10 +317,8 @@ pub fn read_pair(left: &Path, right: &Path) -> Result<(Rgb, Rgb)> {
     Ok((l, r))
 }
 
+/// `dv infer` on one pair (a sequence is `sequence::infer`'s).
 pub fn infer(a: InferArgs) -> Result<ExitCode> {
-    if sequence::is_sequence(&a.left) || sequence::is_sequence(&a.right) {
-        return sequence::infer(&a);
-    }
     if a.warm_start {
         bail!("--warm-start takes a sequence (folders or patterns), not one pair");
     }
@@ -356,7 +372,7 @@ pub fn infer(a: InferArgs) -> Result<ExitCode> {
     }
     if a.json {
         let name = a.left.file_stem().map(|s| s.to_string_lossy()).unwrap_or_default();
-        sequence::print_single(&method, &name, &o)?;
+        report::print_single(&method, &name, &o)?;
     }
     Ok(ExitCode::SUCCESS)
 }

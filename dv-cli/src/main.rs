@@ -8,6 +8,7 @@ mod eval;
 mod infer;
 mod model;
 mod progress;
+mod report;
 mod run;
 mod sequence;
 #[cfg(unix)]
@@ -97,6 +98,7 @@ fn main() -> ExitCode {
     let matches = Cli::command().get_matches();
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     let result = match cli.command {
+        Command::Infer(a) if sequence::is_sequence(&a.left) || sequence::is_sequence(&a.right) => sequence::infer(&a),
         Command::Infer(a) => infer::infer(*a),
         Command::Demo(a) => infer::demo(a),
         Command::Eval(a) => eval::eval(a),

@@ -26,7 +26,7 @@
 //! # Ok::<(), dv_core::Error>(())
 //! ```
 
-use crate::tile::{padded, rows_any, split_columns, sweep, Rows, Tile, BLOCK};
+use crate::tile::{padded, rows_any, split_columns, Rows, Tile, BLOCK};
 use core::ops::Range;
 use dv_core::error::{check_len, Error};
 
@@ -303,6 +303,58 @@ impl Rows for Job<'_, Conv2d<'_>> {
                 },
             );
         }
+    }
+}
+
+/// The tiles of one output row: every block of `CO` output channels that meets `outputs`,
+/// every `XT` of the `wo` columns, over `rows` (scratch rows `wp` apart, the row taps in
+/// physical rows `slots`); `store(channel, first column, sums, columns)` takes each channel's
+/// sums (plus its bias when `add_bias`), of which the first `columns` are in the row.
+#[inline(always)]
+pub(crate) fn sweep<const CO: usize, const XT: usize>(
+    conv: &Conv2d<'_>,
+    (rows, wp, slots): (&[f32], usize, [usize; 3]),
+    outputs: &Range<usize>,
+    wo: usize,
+    tile: &impl Fn(Tile<'_>, &mut [[f32; XT]; CO]),
+    add_bias: bool,
+    mut store: impl FnMut(usize, usize, &[f32; XT], usize),
+) {
+    let taps = conv.inputs * conv.k * conv.k;
+    // The tile writes its sums here: returned by value they went through `memcpy` (7 % of a
+    // 3×3 convolution's `perf` samples on Zen 3).
+    let mut acc = [[0.0f32; XT]; CO];
+    let mut o = outputs.start - outputs.start % CO;
+    while o < outputs.end {
+        let block = &conv.packed[(o / BLOCK) * BLOCK * taps..][..BLOCK * taps];
+        let lane = o % BLOCK;
+        let mut x0 = 0;
+        while x0 < wo {
+            tile(
+                Tile {
+                    rows,
+                    wp,
+                    slots,
+                    x0,
+                    weights: &block[lane..],
+                    inputs: conv.inputs,
+                    k: conv.k,
+                    stride: conv.stride,
+                },
+                &mut acc,
+            );
+            let cols = XT.min(wo - x0);
+            for (j, a) in acc.iter_mut().enumerate() {
+                if let Some(&b) = conv.bias.get(o + j).filter(|_| outputs.contains(&(o + j))) {
+                    if add_bias {
+                        a.iter_mut().for_each(|v| *v += b);
+                    }
+                    store(o + j, x0, a, cols);
+                }
+            }
+            x0 += XT;
+        }
+        o += CO;
     }
 }
 

@@ -32,8 +32,8 @@
 //! # Ok::<(), dv_core::Error>(())
 //! ```
 
-use crate::conv2d::Conv2d;
-use crate::tile::{padded, rows_any, split_columns, sweep, Rows, Tile};
+use crate::conv2d::{sweep, Conv2d};
+use crate::tile::{padded, rows_any, split_columns, Rows, Tile};
 use core::ops::Range;
 use dv_core::error::{check_len, Error};
 use dv_core::volume::VolumeView;

@@ -5,8 +5,6 @@
 //! [`crate::winograd`]'s products (as 1×1 ones) feed it rows through [`Rows`]; which copy
 //! runs is [`dv_core::simd::level`]'s choice, the workspace's one dispatch.
 
-use crate::conv2d::Conv2d;
-use core::ops::Range;
 #[cfg(target_arch = "x86_64")]
 use dv_core::simd::{level, Level};
 
@@ -68,58 +66,6 @@ pub(crate) trait Rows {
     fn rows<const CO: usize, const XT: usize>(self, tile: impl Fn(Tile<'_>, &mut [[f32; XT]; CO]));
 }
 
-/// The tiles of one output row: every block of `CO` output channels that meets `outputs`,
-/// every `XT` of the `wo` columns, over `rows` (scratch rows `wp` apart, the row taps in
-/// physical rows `slots`); `store(channel, first column, sums, columns)` takes each channel's
-/// sums (plus its bias when `add_bias`), of which the first `columns` are in the row.
-#[inline(always)]
-pub(crate) fn sweep<const CO: usize, const XT: usize>(
-    conv: &Conv2d<'_>,
-    (rows, wp, slots): (&[f32], usize, [usize; 3]),
-    outputs: &Range<usize>,
-    wo: usize,
-    tile: &impl Fn(Tile<'_>, &mut [[f32; XT]; CO]),
-    add_bias: bool,
-    mut store: impl FnMut(usize, usize, &[f32; XT], usize),
-) {
-    let taps = conv.inputs * conv.k * conv.k;
-    // The tile writes its sums here: returned by value they went through `memcpy` (7 % of a
-    // 3×3 convolution's `perf` samples on Zen 3).
-    let mut acc = [[0.0f32; XT]; CO];
-    let mut o = outputs.start - outputs.start % CO;
-    while o < outputs.end {
-        let block = &conv.packed[(o / BLOCK) * BLOCK * taps..][..BLOCK * taps];
-        let lane = o % BLOCK;
-        let mut x0 = 0;
-        while x0 < wo {
-            tile(
-                Tile {
-                    rows,
-                    wp,
-                    slots,
-                    x0,
-                    weights: &block[lane..],
-                    inputs: conv.inputs,
-                    k: conv.k,
-                    stride: conv.stride,
-                },
-                &mut acc,
-            );
-            let cols = XT.min(wo - x0);
-            for (j, a) in acc.iter_mut().enumerate() {
-                if let Some(&b) = conv.bias.get(o + j).filter(|_| outputs.contains(&(o + j))) {
-                    if add_bias {
-                        a.iter_mut().for_each(|v| *v += b);
-                    }
-                    store(o + j, x0, a, cols);
-                }
-            }
-            x0 += XT;
-        }
-        o += CO;
-    }
-}
-
 /// `line` split into its odd columns behind a leading zero (`odd[x] = line[2x − 1]`, `odd[0]`
 /// the left padding) and its even ones (`even[x] = line[2x]`), zeros past it.
 #[inline(always)]
@@ -142,14 +88,14 @@ pub(crate) fn split_columns(line: &[f32], odd: &mut [f32], even: &mut [f32]) {
 /// packed weights from the tile's first lane (a block's `[C][k][k][8]`).
 #[derive(Clone, Copy)]
 pub(crate) struct Tile<'r> {
-    rows: &'r [f32],
-    wp: usize,
-    slots: [usize; 3],
-    x0: usize,
-    weights: &'r [f32],
-    inputs: usize,
-    k: usize,
-    stride: usize,
+    pub(crate) rows: &'r [f32],
+    pub(crate) wp: usize,
+    pub(crate) slots: [usize; 3],
+    pub(crate) x0: usize,
+    pub(crate) weights: &'r [f32],
+    pub(crate) inputs: usize,
+    pub(crate) k: usize,
+    pub(crate) stride: usize,
 }
 
 /// The scratch row and column offset tap `(i, j)` of channel `c` reads from, its row in
