@@ -5,27 +5,21 @@
 //! layers have their own: `cargo bench -p dv-kernels --features std --bench kernels`.
 #![allow(missing_docs)] // criterion_group! generates undocumented items
 
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use criterion::{criterion_group, criterion_main, Criterion};
 use dv_core::ddim::{EpsCoef, StepCoef};
 use dv_core::volume::{build, Features, Recipe};
-use dv_core::{filter, regress, twohot, Grid, Map, NoiseSource, Pcg32, Pixels, Schedule};
+use dv_core::{filter, regress, twohot, Map, NoiseSource, Pixels, Schedule};
+use frame::{Frame, L};
 use half::f16;
 use std::hint::black_box;
 
-const L: usize = 48;
+mod frame;
 
 fn math(c: &mut Criterion) {
-    let grid = Grid::from_image(480, 640).unwrap();
+    let mut f = Frame::new();
+    let (grid, mut g) = (f.grid, f.group(c));
     let (cells, pixels) = (grid.cells(), grid.pixels());
-    let mut rng = Pcg32::new(1);
-    let mut rand = |n: usize| {
-        let mut v = vec![0.0f32; n];
-        rng.fill_gaussian(&mut v).unwrap();
-        v
-    };
-    let mut g = c.benchmark_group("640x480");
-    g.throughput(Throughput::Elements(pixels as u64));
-    g.sample_size(10);
+    let mut rand = |n: usize| f.rand(n);
 
     let recipe = Recipe {
         groups: 8,
@@ -121,7 +115,7 @@ fn math(c: &mut Criterion) {
     // One `[L][h][w]` draw: a frame of the default preset takes five.
     let mut gauss = vec![0.0f32; L * cells];
     g.bench_function("noise_gaussian", |b| {
-        b.iter(|| rng.fill_gaussian(black_box(&mut gauss)).unwrap())
+        b.iter(|| f.rng.fill_gaussian(black_box(&mut gauss)).unwrap())
     });
     g.finish();
 }

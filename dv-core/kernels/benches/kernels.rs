@@ -3,26 +3,21 @@
 //! [-- NAME]`; ns/pixel = reported time / 307 200.
 #![allow(missing_docs)] // criterion_group! generates undocumented items
 
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use dv_core::{Grid, NoiseSource, Pcg32, VolumeData, VolumeView};
+use criterion::{criterion_group, criterion_main, Criterion};
+use dv_core::{VolumeData, VolumeView};
 use dv_kernels::{AggregatorTop, Conv2d, Conv3d, CostHead, PhaseConv, Pointwise, Winograd, Winograd3d};
+use frame::{Frame, L};
 use half::f16;
 use std::hint::black_box;
 
-const L: usize = 48;
+#[path = "../../benches/frame/mod.rs"]
+mod frame;
 
 fn kernels(c: &mut Criterion) {
-    let grid = Grid::from_image(480, 640).unwrap();
+    let mut f = Frame::new();
+    let (grid, mut g) = (f.grid, f.group(c));
     let (cells, pixels) = (grid.cells(), grid.pixels());
-    let mut rng = Pcg32::new(1);
-    let mut rand = |n: usize| {
-        let mut v = vec![0.0f32; n];
-        rng.fill_gaussian(&mut v).unwrap();
-        v
-    };
-    let mut g = c.benchmark_group("640x480");
-    g.throughput(Throughput::Elements(pixels as u64));
-    g.sample_size(10);
+    let mut rand = |n: usize| f.rand(n);
     // A volume of C = 16 channels (its values do not change the kernels' speed).
     let vol: Vec<f16> = rand(16 * L * cells).into_iter().map(f16::from_f32).collect();
     // The reference aggregator's head: 8 channels, 3×3×3, one output channel.

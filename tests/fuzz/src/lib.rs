@@ -25,6 +25,19 @@ pub const TARGETS: [&str; 8] = [
     "nnef_graph",
 ];
 
+/// The files of `dir` (a corpus or regression folder), sorted; none when it does not exist.
+pub fn files(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut v: Vec<_> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_file())
+        .collect();
+    v.sort();
+    v
+}
+
 /// Runs target `name` on `data`: whether the parser accepted it; `Err` only for an unknown
 /// name.
 pub fn run(name: &str, data: &[u8]) -> Result<bool, String> {

@@ -4,23 +4,11 @@
 
 use std::path::Path;
 
-fn files(dir: &Path) -> Vec<std::path::PathBuf> {
-    let mut v: Vec<_> = std::fs::read_dir(dir)
-        .into_iter()
-        .flatten()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.is_file())
-        .collect();
-    v.sort();
-    v
-}
-
 #[test]
 fn seeds_are_accepted_and_regressions_do_not_panic() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     for target in dv_fuzz::TARGETS {
-        let seeds = files(&root.join("corpus").join(target));
+        let seeds = dv_fuzz::files(&root.join("corpus").join(target));
         assert!(!seeds.is_empty(), "{target}: no seed corpus");
         for s in seeds {
             let data = std::fs::read(&s).unwrap();
@@ -31,7 +19,7 @@ fn seeds_are_accepted_and_regressions_do_not_panic() {
                 s.display()
             );
         }
-        for r in files(&root.join("regressions").join(target)) {
+        for r in dv_fuzz::files(&root.join("regressions").join(target)) {
             let data = std::fs::read(&r).unwrap();
             assert!(dv_fuzz::run(target, &data).is_ok(), "{}", r.display());
         }
