@@ -3,11 +3,11 @@
 //! coverage feedback; the long runs use libFuzzer (`tests/fuzz/README.md`).
 //!
 //! ```text
-//! dv-fuzz TARGET|all [--execs N] [--seed S] [--timeout-ms MS] [--max-len BYTES] [--crashes DIR]
+//! dv-fuzz TARGET|all [--execs N] [--seconds S] [--seed S] [--timeout-ms MS] [--max-len BYTES] [--crashes DIR]
 //! ```
 //!
 //! Every input of `tests/fuzz/corpus/TARGET/` and `tests/fuzz/regressions/TARGET/` runs once,
-//! then N mutants of them. A panic, an input slower than the timeout or one whose run
+//! then N mutants of them (or as many as fit in `--seconds` a target). A panic, an input slower than the timeout or one whose run
 //! allocates more than 512 MB live is a finding: saved under `--crashes` and counted; the
 //! exit status is 1 if there was any.
 
@@ -179,6 +179,7 @@ fn inputs(dir: &Path) -> Vec<Vec<u8>> {
 struct Args {
     targets: Vec<String>,
     execs: u64,
+    seconds: Option<f64>,
     seed: u64,
     timeout: Duration,
     max_len: usize,
@@ -190,6 +191,7 @@ fn parse_args() -> Result<Args, String> {
     let mut args = Args {
         targets: vec![],
         execs: 10_000,
+        seconds: None,
         seed: 0,
         timeout: Duration::from_secs(2),
         max_len: 1 << 20,
@@ -203,6 +205,7 @@ fn parse_args() -> Result<Args, String> {
         match a.as_str() {
             "--execs" => args.execs = num(it.next(), "--execs")?,
             "--seed" => args.seed = num(it.next(), "--seed")?,
+            "--seconds" => args.seconds = Some(num(it.next(), "--seconds")? as f64),
             "--timeout-ms" => args.timeout = Duration::from_millis(num(it.next(), "--timeout-ms")?),
             "--max-len" => args.max_len = num(it.next(), "--max-len")? as usize,
             "--crashes" => args.crashes = it.next().map(PathBuf::from).ok_or("--crashes needs a folder")?,
@@ -210,7 +213,7 @@ fn parse_args() -> Result<Args, String> {
             t if dv_fuzz::TARGETS.contains(&t) => args.targets.push(t.into()),
             other => {
                 return Err(format!(
-                    "unknown argument `{other}`; usage: dv-fuzz TARGET|all [--execs N] [--seed S] \
+                    "unknown argument `{other}`; usage: dv-fuzz TARGET|all [--execs N] [--seconds S] [--seed S] \
                      [--timeout-ms MS] [--max-len BYTES] [--crashes DIR]; targets: {}",
                     dv_fuzz::TARGETS.join(", ")
                 ))
@@ -269,8 +272,13 @@ fn main() -> ExitCode {
                 .bytes()
                 .fold(0u64, |h, b| h.wrapping_mul(31).wrapping_add(u64::from(b))));
         let (mut found, mut slowest, t0) = (0, Duration::ZERO, Instant::now());
-        let execs = seeds.len() as u64 + args.execs;
+        let mut execs = seeds.len() as u64 + args.execs;
         for i in 0..execs {
+            // The seeds always run; mutants while the time budget lasts.
+            if i >= seeds.len() as u64 && args.seconds.is_some_and(|s| t0.elapsed().as_secs_f64() > s) {
+                execs = i;
+                break;
+            }
             let data = match seeds.get(i as usize) {
                 Some(s) => s.clone(),
                 None => {
