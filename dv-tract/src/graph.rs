@@ -57,6 +57,23 @@ fn avoid_amx_int8() {
     }
 }
 
+/// Runs tract's reader of `file` (`read`), its panics an error: tract 0.23.10's ONNX reader
+/// panics on some malformed graphs (a missing map key in `ParsingContext::parse_graph`, found by
+/// `tests/fuzz`'s `graph` target; `tests/fuzz/regressions/graph/`), and a bad model file must
+/// be one printable error line, not a crash. The panic hook is silenced for the call (it would
+/// print the panic first); a panic on another thread meanwhile goes unprinted. Builds with
+/// `panic = "abort"` (the drone profile, NNEF only) cannot catch one.
+fn reader<T>(file: &str, read: impl FnOnce() -> T) -> Result<T> {
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(read));
+    std::panic::set_hook(hook);
+    r.map_err(|_| Error::Interface {
+        file: file.into(),
+        message: "tract's reader failed on it (a malformed graph)".into(),
+    })
+}
+
 /// A parsed graph with its interface checked against `model.toml`.
 pub(crate) struct Graph {
     pub(crate) file: String,
@@ -126,9 +143,11 @@ impl Graph {
             for &[w, h] in sizes {
                 let f = sized_file(file, w, h);
                 let err = |e| graph_err(&f, e);
-                let model = tract_nnef::nnef()
-                    .model_for_read(&mut std::io::Cursor::new(bundle.file(&f)?))
-                    .map_err(err)?;
+                let bytes = bundle.file(&f)?;
+                let model = reader(&f, || {
+                    tract_nnef::nnef().model_for_read(&mut std::io::Cursor::new(bytes))
+                })?
+                .map_err(err)?;
                 check_names(
                     &f,
                     "inputs",
@@ -157,11 +176,13 @@ impl Graph {
     fn parse_onnx(file: &str, bytes: &[u8], spec: &GraphSpec) -> Result<Source> {
         use tract_onnx::prelude::Framework as _;
         let err = |e| graph_err(file, e);
-        let model = tract_onnx::onnx()
-            .with_ignore_output_shapes(true)
-            .with_ignore_value_info(true)
-            .model_for_read(&mut std::io::Cursor::new(bytes))
-            .map_err(err)?;
+        let model = reader(file, || {
+            tract_onnx::onnx()
+                .with_ignore_output_shapes(true)
+                .with_ignore_value_info(true)
+                .model_for_read(&mut std::io::Cursor::new(bytes))
+        })?
+        .map_err(err)?;
         check_names(
             file,
             "inputs",

@@ -2,6 +2,8 @@
 //! a non-zero exit, no panic, no output file, and its inputs untouched.
 
 use crate::common::*;
+use dv_tract::bundle::sha256_hex;
+use std::path::Path;
 
 #[test]
 fn bad_input_fails_cleanly() {
@@ -40,6 +42,26 @@ fn bad_input_fails_cleanly() {
         }
         std::fs::write(p("tampered").join(e.file_name()), b).unwrap();
     }
+    // The bundle with a base aggregator graph that made tract's ONNX reader panic (found by
+    // tests/fuzz), its checksum updated: a bad model file, not a crash.
+    std::fs::create_dir(p("panicky")).unwrap();
+    let graph = std::fs::read(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fuzz/regressions/graph/tract-onnx-panic-95861.onnx"),
+    )
+    .unwrap();
+    let shipped = std::fs::read(bundle_dir().join("base_aggregator.onnx")).unwrap();
+    for e in std::fs::read_dir(bundle_dir()).unwrap() {
+        let e = e.unwrap();
+        let mut b = std::fs::read(e.path()).unwrap();
+        if e.file_name() == "base_aggregator.onnx" {
+            b = graph.clone();
+        } else if e.file_name() == "model.toml" {
+            let toml = String::from_utf8(b).unwrap();
+            let (old, new) = (sha256_hex(&shipped), sha256_hex(&graph));
+            b = toml.replace(&old, &new).into_bytes();
+        }
+        std::fs::write(p("panicky").join(e.file_name()), b).unwrap();
+    }
     let (ls, rs) = (s(&l), s(&r));
     let owned = |n: &str| s(&p(n)).to_string();
     let (garbage, truncated, small, tiny) = (
@@ -49,7 +71,7 @@ fn bad_input_fails_cleanly() {
         owned("tiny.png"),
     );
     let (badmodel, tampered, cjpg, txt) = (owned("badmodel"), owned("tampered"), owned("c.jpg"), owned("out.txt"));
-    let (random, random_tgz) = (owned("random.bin"), owned("random.tgz"));
+    let (random, random_tgz, panicky) = (owned("random.bin"), owned("random.tgz"), owned("panicky"));
     std::fs::write(p("bad.json"), r#"{"fx": 451.0, "cx0": 300, "cy": 250}"#).unwrap();
     std::fs::write(
         p("bad.yml"),
@@ -87,6 +109,7 @@ fn bad_input_fails_cleanly() {
         ),
         (vec!["infer", ls, rs, "-o", o, "--model", gts], "archive"),
         (vec!["infer", ls, rs, "-o", o, "--model", &random], "not a bundle"),
+        (vec!["infer", ls, rs, "-o", o, "--model", &panicky], "malformed graph"),
         (vec!["infer", ls, rs, "-o", o, "--model", &random_tgz], "not a bundle"),
         (
             vec!["infer", ls, rs, "-o", o, "--save-steps", dir, "--probe", "5000,1"],
