@@ -59,8 +59,9 @@ fn decode(path: &Path, bytes: &[u8]) -> Result<image::DynamicImage> {
         bail!("{}: not a PNG, JPEG, PPM or PGM image", path.display());
     }
     reader.limits(limits());
-    reader
-        .decode()
+    // A decoder that panics on a malformed file (`dv_tract::error::catch_panic`) fails it.
+    dv_tract::error::catch_panic(|| reader.decode())
+        .ok_or_else(|| anyhow!("{}: cannot decode image (malformed)", path.display()))?
         .with_context(|| format!("{}: cannot decode image", path.display()))
 }
 

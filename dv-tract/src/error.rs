@@ -93,3 +93,16 @@ pub(crate) fn graph_err(file: &str, e: impl std::fmt::Display) -> Error {
         message: format!("{e:#}"),
     }
 }
+
+/// Runs `f`, a third-party parser, with its panic caught (`None`) and unprinted: some panic on
+/// malformed input (tract-onnx 0.23.10's graph reader, zune-jpeg 0.5.15's decoder under
+/// overflow checks: both found by `tests/fuzz`), and a bad file must be one printable error
+/// line, not a crash. The panic hook is silenced for the call (a panic on another thread
+/// meanwhile goes unprinted). Builds with `panic = "abort"` cannot catch one.
+pub fn catch_panic<T>(f: impl FnOnce() -> T) -> Option<T> {
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    std::panic::set_hook(hook);
+    r.ok()
+}

@@ -57,18 +57,10 @@ fn avoid_amx_int8() {
     }
 }
 
-/// Runs tract's reader of `file` (`read`), its panics an error: tract 0.23.10's ONNX reader
-/// panics on some malformed graphs (a missing map key in `ParsingContext::parse_graph`, found by
-/// `tests/fuzz`'s `graph` target; `tests/fuzz/regressions/graph/`), and a bad model file must
-/// be one printable error line, not a crash. The panic hook is silenced for the call (it would
-/// print the panic first); a panic on another thread meanwhile goes unprinted. Builds with
-/// `panic = "abort"` (the drone profile, NNEF only) cannot catch one.
+/// Runs tract's reader of `file` (`read`), its panics an error ([`crate::error::catch_panic`]:
+/// `tests/fuzz/regressions/graph/` holds a graph tract-onnx 0.23.10 panics on).
 fn reader<T>(file: &str, read: impl FnOnce() -> T) -> Result<T> {
-    let hook = std::panic::take_hook();
-    std::panic::set_hook(Box::new(|_| {}));
-    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(read));
-    std::panic::set_hook(hook);
-    r.map_err(|_| Error::Interface {
+    crate::error::catch_panic(read).ok_or_else(|| Error::Interface {
         file: file.into(),
         message: "tract's reader failed on it (a malformed graph)".into(),
     })
