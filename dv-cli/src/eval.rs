@@ -3,6 +3,7 @@
 use crate::colormap;
 use crate::datasets::{self, Format, Frame};
 use crate::io::{self, Map, Outputs};
+use crate::progress::Progress;
 use crate::run::{self, Method, ModelArgs};
 use anyhow::{bail, Context, Result};
 use dv_tract::dv_core::metrics::{evaluate, Mean, Metrics};
@@ -181,8 +182,8 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     };
     let model_name = bundle.manifest().name.clone();
     let mut p = a.model.pipeline(bundle, false)?;
-    let bar = run::progress((frames.len() * methods.len()) as u64);
-    let say = |s: String| run::say(&bar, s);
+    let bar = Progress::new((frames.len() * methods.len()) as u64);
+    let say = |s: String| bar.println(&s);
     let mut results = Vec::new();
     for method in &methods {
         if !a.json {

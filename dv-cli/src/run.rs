@@ -3,7 +3,6 @@
 
 use crate::embedded;
 use crate::io::Rgb;
-use crate::progress::Progress;
 use anyhow::{bail, Context, Result};
 use dv_tract::bundle::{ablated_name, steps_name};
 use dv_tract::dv_core::config::{Config, Preset};
@@ -354,16 +353,6 @@ pub fn frame_from(
             None => p.run_limited(&l, &r, c, seed, limit)?,
         },
     })
-}
-
-/// A progress line on stderr when it is a terminal, else nothing.
-pub fn progress(len: u64) -> Progress {
-    Progress::new(len)
-}
-
-/// Prints a line on stdout above the progress line.
-pub fn say(bar: &Progress, line: String) {
-    bar.println(&line);
 }
 
 /// `--warm-start` over a stream of frames (DESIGN.md §1.8): decides each frame's start and

@@ -5,6 +5,7 @@
 use crate::infer::{self, InferArgs, Targets};
 use crate::io::{Outputs, Rgb};
 use crate::metric::Calib;
+use crate::progress::Progress;
 use crate::report::{latency, planning, summary, Record};
 use crate::run::{self, Method};
 use anyhow::{bail, Context, Result};
@@ -238,7 +239,7 @@ pub fn infer(a: &InferArgs) -> Result<ExitCode> {
         calibs: HashMap::new(),
         warm,
     };
-    let bar = run::progress(pairs.len() as u64);
+    let bar = Progress::new(pairs.len() as u64);
     let (mut ok, mut failed) = (Vec::new(), Vec::new());
     let t0 = Instant::now();
     std::thread::scope(|scope| -> Result<()> {
@@ -269,7 +270,7 @@ pub fn infer(a: &InferArgs) -> Result<ExitCode> {
                         if let Some(s) = rec.start {
                             steps += &format!(", {s}");
                         }
-                        run::say(&bar, format!("{:<28} {w}x{h} {:>8.0} ms  {steps}", rec.name, rec.ms));
+                        bar.println(&format!("{:<28} {w}x{h} {:>8.0} ms  {steps}", rec.name, rec.ms));
                     }
                     ok.push(rec);
                 }

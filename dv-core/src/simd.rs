@@ -1,5 +1,5 @@
 //! The one run-time choice of instruction set for every hot loop of the workspace: dv-core's
-//! own (regression, volume, noise, through [`simd_dispatch!`](crate::simd_dispatch)) and
+//! own (regression, volume, noise, through the `simd_dispatch!` macro) and
 //! `dv-kernels`' register tiles (which match on [`level`]).
 //!
 //! Every copy of a kernel sums in one order, so each level gives the same bits: the wider
@@ -77,5 +77,3 @@ macro_rules! simd_dispatch {
         }
     };
 }
-
-pub use crate::simd_dispatch as dispatch;

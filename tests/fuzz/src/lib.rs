@@ -9,6 +9,7 @@
 //! assert_eq!(dv_fuzz::run("pfm", b"Pf\n1 1\n-1.0\n"), Ok(false));
 //! ```
 
+use dv_tract::bundle::sha256_hex;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::OnceLock;
@@ -109,22 +110,56 @@ fn shipped() -> &'static BTreeMap<String, Vec<u8>> {
     FILES.get_or_init(|| read_bundle("bundle", |_| true))
 }
 
-/// The shipped NNEF bundle (`models/bundle-nnef`) cut to its 320×128 graphs (three to parse
-/// a run, not nine), with the base aggregator's archive unpacked: `model.toml`, the other
-/// files, and that archive's entries.
-type NnefParts = (String, BTreeMap<String, Vec<u8>>, Vec<(String, Vec<u8>)>);
+/// A shipped bundle with one graph file to replace, read once: its other files, its
+/// `model.toml` text, and the name and shipped checksum of that graph file.
+struct Host {
+    files: BTreeMap<String, Vec<u8>>,
+    toml: String,
+    graph: &'static str,
+    sum: String,
+}
 
-fn shipped_nnef() -> &'static NnefParts {
-    static PARTS: OnceLock<NnefParts> = OnceLock::new();
+impl Host {
+    /// `files` less `model.toml` and `graph`, which must both be there (else an empty host,
+    /// which every input fails).
+    fn new(mut files: BTreeMap<String, Vec<u8>>, graph: &'static str) -> Host {
+        let toml = files.remove("model.toml").unwrap_or_default();
+        let sum = files.remove(graph).map(|g| sha256_hex(&g)).unwrap_or_default();
+        Host {
+            files,
+            toml: String::from_utf8_lossy(&toml).into_owned(),
+            graph,
+            sum,
+        }
+    }
+
+    /// Whether the bundle with `bytes` as its graph file (the checksum updated) builds a
+    /// pipeline: tract parses every graph, `dv-tract` checks their interfaces.
+    fn pipeline_with(&self, bytes: Vec<u8>) -> bool {
+        let mut files = self.files.clone();
+        let toml = self.toml.replace(&self.sum, &sha256_hex(&bytes));
+        files.insert("model.toml".into(), toml.into_bytes());
+        files.insert(self.graph.into(), bytes);
+        dv_tract::Bundle::from_files(files)
+            .and_then(|bundle| dv_tract::Pipeline::new(bundle, dv_tract::Options::default()))
+            .is_ok()
+    }
+}
+
+/// An archive's entries: names and contents.
+type Entries = Vec<(String, Vec<u8>)>;
+
+/// The NNEF base aggregator that [`nnef_graph`] rewrites.
+const BASE_NNEF: &str = "base_aggregator.320x128.nnef.tgz";
+
+/// The shipped NNEF bundle (`models/bundle-nnef`) cut to its 320×128 graphs (three to parse
+/// a run, not nine), and the entries of its base aggregator's archive.
+fn shipped_nnef() -> &'static (Host, Entries) {
+    static PARTS: OnceLock<(Host, Entries)> = OnceLock::new();
     PARTS.get_or_init(|| {
-        let mut files = read_bundle("bundle-nnef", |n| !n.ends_with(".nnef.tgz") || n.contains(".320x128."));
-        let toml = files
-            .remove("model.toml")
-            .map(|t| String::from_utf8_lossy(&t).into_owned())
-            .unwrap_or_default();
-        let toml = toml.replace("sizes = [[320, 128], [640, 480], [1280, 720]]", "sizes = [[320, 128]]");
+        let files = read_bundle("bundle-nnef", |n| !n.ends_with(".nnef.tgz") || n.contains(".320x128."));
         let mut entries = Vec::new();
-        if let Some(tgz) = files.remove(BASE_NNEF) {
+        if let Some(tgz) = files.get(BASE_NNEF) {
             let mut ar = tar::Archive::new(flate2::read::GzDecoder::new(tgz.as_slice()));
             for mut e in ar.entries().into_iter().flatten().flatten() {
                 let name = e.path().map(|p| p.to_string_lossy().into_owned()).unwrap_or_default();
@@ -134,12 +169,13 @@ fn shipped_nnef() -> &'static NnefParts {
                 }
             }
         }
-        (toml, files, entries)
+        let mut host = Host::new(files, BASE_NNEF);
+        host.toml = host
+            .toml
+            .replace("sizes = [[320, 128], [640, 480], [1280, 720]]", "sizes = [[320, 128]]");
+        (host, entries)
     })
 }
-
-/// The NNEF base aggregator that [`nnef_graph`] rewrites.
-const BASE_NNEF: &str = "base_aggregator.320x128.nnef.tgz";
 
 /// The shipped bundle with `model.toml` (formats, sizes, presets, checksums) replaced by `data`
 /// and, when it names one, its `b(t)` table checked against the shipped `time_bias.bin`.
@@ -153,27 +189,16 @@ pub fn bundle_manifest(data: &[u8]) -> bool {
 /// updated), then the pipeline built: the graph is parsed by tract and its interface checked
 /// against `model.toml` by `dv-tract`.
 pub fn graph(data: &[u8]) -> bool {
-    let mut files = shipped().clone();
-    let Some(toml) = files.get("model.toml").and_then(|t| std::str::from_utf8(t).ok()) else {
-        return false;
-    };
-    let Some(old) = files.get("base_aggregator.onnx") else {
-        return false;
-    };
-    let (old_sum, new_sum) = (sha256_hex(old), sha256_hex(data));
-    let toml = toml.replace(&old_sum, &new_sum);
-    files.insert("model.toml".into(), toml.into_bytes());
-    files.insert("base_aggregator.onnx".into(), data.to_vec());
-    dv_tract::Bundle::from_files(files)
-        .and_then(|bundle| dv_tract::Pipeline::new(bundle, dv_tract::Options::default()))
-        .is_ok()
+    static HOST: OnceLock<Host> = OnceLock::new();
+    HOST.get_or_init(|| Host::new(shipped().clone(), "base_aggregator.onnx"))
+        .pipeline_with(data.to_vec())
 }
 
 /// The shipped NNEF bundle (320×128 graphs) with its base aggregator's `graph.nnef` text
 /// replaced by `data` (the archive rebuilt, its checksum updated), through `Pipeline::new`:
 /// tract-nnef parses it, `dv-tract` checks its interface.
 pub fn nnef_graph(data: &[u8]) -> bool {
-    let (toml, files, entries) = shipped_nnef();
+    let (host, entries) = shipped_nnef();
     let mut tarred = tar::Builder::new(Vec::new());
     for (name, bytes) in entries {
         let body: &[u8] = if name.ends_with("graph.nnef") { data } else { bytes };
@@ -190,25 +215,5 @@ pub fn nnef_graph(data: &[u8]) -> bool {
     if std::io::Write::write_all(&mut gz, &tarred).is_err() {
         return false;
     }
-    let Ok(tgz) = gz.finish() else { return false };
-    let Some(old) = std::fs::read(
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../models/bundle-nnef")
-            .join(BASE_NNEF),
-    )
-    .ok() else {
-        return false;
-    };
-    let toml = toml.replace(&sha256_hex(&old), &sha256_hex(&tgz));
-    let mut files = files.clone();
-    files.insert("model.toml".into(), toml.into_bytes());
-    files.insert(BASE_NNEF.into(), tgz);
-    dv_tract::Bundle::from_files(files)
-        .and_then(|bundle| dv_tract::Pipeline::new(bundle, dv_tract::Options::default()))
-        .is_ok()
-}
-
-/// Lower-case hex SHA-256, as `model.toml` writes it.
-fn sha256_hex(data: &[u8]) -> String {
-    dv_tract::bundle::sha256_hex(data)
+    gz.finish().is_ok_and(|tgz| host.pipeline_with(tgz))
 }
